@@ -1,0 +1,235 @@
+"""Elimination of tetrahedra ("sculpting"), ALGORITHM.md section 4 (paper, section 2).
+
+Input is the full positively oriented Delaunay set; the output keeps the tets that form the
+polyhedral approximation of the domain:
+
+- I.   remove tets whose centroid lies outside (u(c) > 0);
+- II.  remove external *bridges*: tets whose faces cross the outside (D12);
+- III/IV. remove shallow external tets that leave no pocket behind (D13, D14);
+- repeat II and III/IV until a pass removes nothing;
+- V.   once, remove flat external tets near the boundary that leave no pocket (D15).
+
+A tet is *external* when one of its faces is a boundary face, i.e. owned by this tet alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from meshing._typing import FloatArray, IntArray
+from meshing.delaunay import EDGE_TABLE, FACE_TABLE, face_keys
+
+BRIDGE_SAMPLES = np.array([0.25, 0.5, 0.75])
+"""Samples on the segment from a face vertex to the incentre (the incentre itself, t = 1,
+is shared by the three vertices and evaluated once)."""
+
+FACE_PAIRS = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+FLAT_MIN_DIHEDRAL = 10.0
+FLAT_MAX_DIHEDRAL = 170.0
+FLAT_NEAR = 0.25
+"""Rule V applies when u > -0.25 M f |g| at the centroid or a vertex."""
+
+
+@dataclass
+class SculptStats:
+    """How many tets each rule removed."""
+
+    outside: int = 0
+    bridge: int = 0
+    shallow: int = 0
+    flat: int = 0
+    passes: int = 0
+    removed: dict = field(default_factory=dict)
+
+
+def dihedral_extremes(points: FloatArray, tets: IntArray) -> tuple[FloatArray, FloatArray]:
+    """Minimum and maximum dihedral angle of every tet, in degrees.
+
+    The dihedral angle at the edge shared by faces f and g is pi minus the angle between
+    their outward normals.
+
+    returns : min (m,), max (m,)
+    """
+    p = points[tets]  # (m, 4, 3)
+    normals = np.empty((len(tets), 4, 3))
+    for f in range(4):
+        a, b, c = (p[:, k] for k in FACE_TABLE[f])
+        normals[:, f] = np.cross(b - a, c - a)
+    norms = np.sqrt(np.einsum("mfi,mfi->mf", normals, normals))
+    unit = normals / np.maximum(norms, 1e-300)[..., None]
+    cosang = np.einsum("mpi,mpi->mp", unit[:, FACE_PAIRS[:, 0]], unit[:, FACE_PAIRS[:, 1]])
+    dihedral = 180.0 - np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    return dihedral.min(axis=1), dihedral.max(axis=1)
+
+
+def _norm(v: FloatArray) -> FloatArray:
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
+def bridge_flags(points: FloatArray, tets: IntArray, value: Callable) -> IntArray:
+    """Rule II (D12) for each tet: is it a bridge?
+
+    For each face, each of its vertices v is marked when u > 0 at one of the samples on the
+    segment from v to the face incentre. The tet is a bridge when a vertex has 3 marks or at
+    least two vertices have 2 or more.
+
+    value : callable (k, 3) -> (k,), u
+    returns : (m,) bool
+    """
+    m = len(tets)
+    if m == 0:
+        return np.zeros(0, dtype=bool)
+    p = points[tets]  # (m, 4, 3)
+    fv = p[:, FACE_TABLE]  # (m, 4 faces, 3 vertices, 3)
+    # side opposite vertex j of the face: between the other two
+    side = _norm(fv[:, :, [1, 2, 0]] - fv[:, :, [2, 0, 1]])  # (m, 4, 3)
+    incentre = (
+        np.einsum("mfj,mfji->mfi", side, fv) / np.maximum(side.sum(axis=2), 1e-300)[..., None]
+    )
+    t = BRIDGE_SAMPLES[None, None, None, :, None]
+    seg = fv[:, :, :, None, :] + t * (incentre[:, :, None, None, :] - fv[:, :, :, None, :])
+    u_seg = value(seg.reshape(-1, 3)).reshape(m, 4, 3, len(BRIDGE_SAMPLES))
+    u_inc = value(incentre.reshape(-1, 3)).reshape(m, 4)
+    mark = (u_seg > 0.0).any(axis=3) | (u_inc > 0.0)[:, :, None]  # (m, 4, 3)
+    count = np.zeros((m, 4), dtype=np.int64)
+    for f in range(4):
+        for j in range(3):
+            count[:, FACE_TABLE[f, j]] += mark[:, f, j]
+    return (count == 3).any(axis=1) | ((count >= 2).sum(axis=1) >= 2)
+
+
+def enters_tet(points: FloatArray, tets: IntArray, direction: FloatArray) -> IntArray:
+    """Whether the ray from each vertex along ``direction`` of that vertex enters the tet.
+
+    Solves ``[a - p, b - p, c - p] lam = d`` over the other three vertices by Cramer's rule
+    and tests ``lam >= 0``.
+
+    direction : (n, 3) float, per vertex (the outward unit normal ghat)
+    returns : (m, 4) bool
+    """
+    p = points[tets]
+    out = np.empty((len(tets), 4), dtype=bool)
+    for v in range(4):
+        others = [k for k in range(4) if k != v]
+        e1, e2, e3 = (p[:, k] - p[:, v] for k in others)
+        d = direction[tets[:, v]]
+        c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
+        det = np.einsum("ij,ij->i", e1, c23)
+        lam = (
+            np.stack([np.einsum("ij,ij->i", d, c) for c in (c23, c31, c12)], axis=1)
+            * np.sign(det)[:, None]
+        )
+        out[:, v] = (lam >= 0.0).all(axis=1)
+    return out
+
+
+def sculpt(
+    points: FloatArray,
+    tets: IntArray,
+    f,
+    size: Callable[[FloatArray], FloatArray],
+    eps_hat: float,
+    uv: FloatArray,
+    gv: FloatArray,
+    sv: FloatArray,
+    stats: SculptStats | None = None,
+) -> IntArray:
+    """Apply rules I-V and return the kept tets.
+
+    points : (n, 3) float
+    tets : (m, 4) int, positively oriented Delaunay tets
+    f : implicit function with ``eval(x) -> (u, g)`` and ``__call__(x) -> u``
+    size : callable, the local target ``M f(x)``
+    eps_hat : relative geometric tolerance, eps_b = eps_hat M f
+    uv, gv, sv : (n,), (n, 3), (n,) u, grad u and M f at the vertices
+    returns : (k, 4) int, the kept tets
+    """
+    stats = stats if stats is not None else SculptStats()
+    n = len(points)
+    c = points[tets].mean(axis=1)
+    uc, gc = f.eval(c)
+    inside = uc <= 0.0
+    stats.outside = int((~inside).sum())
+    T = tets[inside]
+    c, uc, gc = c[inside], uc[inside], gc[inside]
+    m = len(T)
+    if m == 0:
+        return T
+    sc = size(c)
+    gcn = _norm(gc)
+    dist_c = uc / np.maximum(gcn, 1e-300)
+
+    p = points[T]
+    e = p[:, EDGE_TABLE[:, 1]] - p[:, EDGE_TABLE[:, 0]]
+    elen = _norm(e)
+    mids = 0.5 * (p[:, EDGE_TABLE[:, 1]] + p[:, EDGE_TABLE[:, 0]])
+    rho = (elen / size(mids.reshape(-1, 3)).reshape(m, 6)).max(axis=1)
+
+    gvn = np.maximum(_norm(gv), 1e-300)
+    dv = uv / gvn  # signed distance estimate at the vertices
+    deep_v = uv < -eps_hat * sv * gvn
+    maxlen = elen.max(axis=1)
+
+    # Candidates: tets that some rule could remove (all others are too deep for II-V).
+    shallow = dist_c > -eps_hat * sc * np.maximum(1.0, rho)
+    near = (dv[T] > -FLAT_NEAR * sv[T]).any(axis=1) | (dist_c > -FLAT_NEAR * sc)
+    reach = (dv[T] > -2.0 * maxlen[:, None]).any(axis=1)
+    cand = shallow | near | reach
+
+    bridge = np.zeros(m, dtype=bool)
+    idx = np.flatnonzero(reach)
+    bridge[idx] = bridge_flags(points, T[idx], f)
+
+    ghat = gv / gvn[:, None]
+    enters = np.ones((m, 4), dtype=bool)
+    idx = np.flatnonzero(cand)
+    enters[idx] = enters_tet(points, T[idx], ghat)
+    guarded = deep_v[T] & ~enters  # (m, 4): removal would expose this deep vertex wrongly
+
+    dmin, dmax = np.full(m, 90.0), np.full(m, 90.0)
+    idx = np.flatnonzero(near)
+    dmin[idx], dmax[idx] = dihedral_extremes(points, T[idx])
+    flat = (dmin < FLAT_MIN_DIHEDRAL) | (dmax > FLAT_MAX_DIHEDRAL)
+
+    keys = face_keys(T, n)
+    _, fid = np.unique(keys.ravel(), return_inverse=True)
+    fid = fid.reshape(m, 4)
+    nf = int(fid.max()) + 1
+    alive = np.ones(m, dtype=bool)
+
+    def external() -> IntArray:
+        counts = np.bincount(fid[alive].ravel(), minlength=nf)
+        isb = (counts[fid] == 1) & alive[:, None]
+        return isb
+
+    def pocket_free(isb: IntArray) -> IntArray:
+        bvert = np.zeros(n, dtype=bool)
+        owner, local = np.nonzero(isb)
+        bvert[T[owner[:, None], FACE_TABLE[local]].ravel()] = True
+        return ~(guarded & ~bvert[T]).any(axis=1)
+
+    while True:
+        stats.passes += 1
+        ext = external().any(axis=1)
+        rm = ext & bridge
+        n_bridge = int(rm.sum())
+        alive[rm] = False
+        isb = external()
+        ext = isb.any(axis=1)
+        rm = ext & shallow & pocket_free(isb)
+        n_shallow = int(rm.sum())
+        alive[rm] = False
+        stats.bridge += n_bridge
+        stats.shallow += n_shallow
+        if n_bridge == 0 and n_shallow == 0:
+            break
+
+    isb = external()
+    ext = isb.any(axis=1)
+    rm = ext & flat & near & pocket_free(isb)
+    stats.flat = int(rm.sum())
+    alive[rm] = False
+    return T[alive]
