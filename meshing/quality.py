@@ -82,6 +82,13 @@ def _norm(a: FloatArray) -> FloatArray:
     return np.sqrt(_dot(a, a))
 
 
+def _cross3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Cross product of arrays whose first axis holds the three components."""
+    return np.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 def tet_volumes(points: npt.ArrayLike, tets: npt.ArrayLike) -> FloatArray:
     """Signed volumes ``det[p1-p0, p2-p0, p3-p0] / 6``.
 
@@ -119,15 +126,19 @@ def dihedral_angles(points: npt.ArrayLike, tets: npt.ArrayLike) -> FloatArray:
     returns : (m, 6) float, column ``j`` is the edge ``EDGES[j]``
     """
     points, tets = as_points(points), as_cells(tets, 4, "tets")
-    p = points[tets]  # (m, 4, 3)
-    pi, pj = p[:, EDGES[:, 0]], p[:, EDGES[:, 1]]
-    pk, pl = p[:, _OPPOSITE[:, 0]], p[:, _OPPOSITE[:, 1]]
+    # coordinate planes (3, m, 4): component-wise arithmetic is several times faster than
+    # np.cross / einsum over (m, 6, 3) stacks
+    p = np.moveaxis(points[tets], 2, 0)
+    pi, pj = p[:, :, EDGES[:, 0]], p[:, :, EDGES[:, 1]]
     e = pj - pi
-    cos_part = np.einsum("mek,mek->me", np.cross(e, pk - pi), np.cross(e, pl - pi))
-    det = np.abs(
-        np.einsum("mk,mk->m", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
-    )
-    sin_part = np.sqrt(np.einsum("mek,mek->me", e, e)) * det[:, None]
+    u = p[:, :, _OPPOSITE[:, 0]] - pi
+    w = p[:, :, _OPPOSITE[:, 1]] - pi
+    nu, nw = _cross3(e, u), _cross3(e, w)
+    cos_part = nu[0] * nw[0] + nu[1] * nw[1] + nu[2] * nw[2]
+    a, b, c = p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0], p[:, :, 3] - p[:, :, 0]
+    n = _cross3(a, b)
+    det = np.abs(n[0] * c[0] + n[1] * c[1] + n[2] * c[2])
+    sin_part = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) * det[:, None]
     return np.degrees(np.arctan2(sin_part, cos_part))
 
 
@@ -191,6 +202,24 @@ def volume_length(points: npt.ArrayLike, tets: npt.ArrayLike) -> FloatArray:
 # topology
 
 
+def _row_key(rows: IntArray) -> IntArray | None:
+    """One int64 per row that orders rows lexicographically, or None if it would overflow."""
+    base = int(rows.max()) + 1 if rows.size else 1
+    if rows.min(initial=0) < 0 or base ** rows.shape[1] >= 2**63:
+        return None
+    key = rows[:, 0].astype(np.int64)
+    for j in range(1, rows.shape[1]):
+        key = key * base + rows[:, j]
+    return key
+
+
+def _unique_edges(tets: IntArray) -> IntArray:
+    """The distinct edges of a tet list, rows ``(lo, hi)``, ``lo < hi``, sorted."""
+    e = np.sort(tets[:, EDGES].reshape(-1, 2), axis=1)
+    order, starts, _ = _group_rows(e)
+    return e[order[starts]]
+
+
 def _group_rows(rows: IntArray) -> tuple[IntArray, IntArray, IntArray]:
     """Group equal rows of a sorted-within-row int array.
 
@@ -200,10 +229,17 @@ def _group_rows(rows: IntArray) -> tuple[IntArray, IntArray, IntArray]:
     if len(rows) == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, empty
-    order = np.lexsort(rows.T[::-1])
-    s = rows[order]
-    new = np.ones(len(s), dtype=bool)
-    new[1:] = np.any(s[1:] != s[:-1], axis=1)
+    key = _row_key(rows)
+    if key is not None:
+        order = np.argsort(key, kind="stable")
+        s = key[order]
+        new = np.ones(len(s), dtype=bool)
+        new[1:] = s[1:] != s[:-1]
+    else:
+        order = np.lexsort(rows.T[::-1])
+        s = rows[order]
+        new = np.ones(len(s), dtype=bool)
+        new[1:] = np.any(s[1:] != s[:-1], axis=1)
     starts = np.flatnonzero(new)
     counts = np.diff(np.append(starts, len(s)))
     return order, starts, counts
@@ -240,7 +276,7 @@ def solid_euler(tets: npt.ArrayLike) -> int:
     if len(tets) == 0:
         return 0
     v = len(np.unique(tets))
-    e = _unique_count(tets[:, EDGES].reshape(-1, 2))
+    e = len(_unique_edges(tets))
     f = _unique_count(tets[:, FACES].reshape(-1, 3))
     return int(v - e + f - len(tets))
 
@@ -857,8 +893,7 @@ def quality_report(
             volume=float(vol.sum()),
         )
         if size is not None or h is not None:
-            e = tets[:, EDGES].reshape(-1, 2)
-            e = np.unique(np.sort(e, axis=1), axis=0)
+            e = _unique_edges(tets)
             pa, pb = points[e[:, 0]], points[e[:, 1]]
             ratio = _norm(pb - pa) / scale_at(0.5 * (pa + pb))
             out.update(
