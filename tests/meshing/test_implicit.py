@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
+from meshing.compile import compile_domain
+from meshing.errors import SpecError
 from meshing.implicit import (
     Box,
     Cone,
@@ -393,3 +399,92 @@ def test_empty_input():
     assert f(x).shape == (0,)
     ev = f.eval_active(x, 1e-8)
     assert ev.act_g.shape == (0, 3, 3) and ev.ggen.shape == (0, 3)
+
+
+# --- compile_domain on the benchmark cases --------------------------------------------------
+
+BENCH = Path(__file__).resolve().parents[3] / "shared" / "bench"
+BENCH_CASES = [f"D{i}" for i in range(1, 8)]
+
+
+def _namespace(obj):
+    if isinstance(obj, dict):
+        return SimpleNamespace(**{k: _namespace(v) for k, v in obj.items()})
+    if isinstance(obj, list):
+        return [_namespace(v) for v in obj]
+    return obj
+
+
+def load_bench(case, as_spec=True):
+    path = BENCH / f"{case}.json"
+    if not path.exists():
+        pytest.skip(f"benchmark file {path} not available")
+    raw = json.loads(path.read_text())
+    if as_spec:
+        spec = pytest.importorskip("meshing.spec")
+        return spec.parse_job(raw)
+    return _namespace(raw)
+
+
+@pytest.mark.parametrize("case", BENCH_CASES)
+@pytest.mark.parametrize("as_spec", [True, False], ids=["spec", "namespace"])
+def test_benchmarks_compile_and_bounds_contain_interior(case, as_spec):
+    job = load_bench(case, as_spec)
+    f = compile_domain(job.domain)
+    lo, hi = f.bounds()
+    assert np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)
+    pad = 0.3 * (hi - lo)
+    x = np.random.default_rng(8).uniform(lo - pad, hi + pad, size=(200_000, 3))
+    inside = x[f(x) < 0]
+    assert len(inside) > 1000
+    assert np.all(inside >= lo) and np.all(inside <= hi)
+    # the box is not much larger than the sampled interior
+    assert np.all(inside.min(axis=0) - lo < 0.1 * (hi - lo))
+    assert np.all(hi - inside.max(axis=0) < 0.1 * (hi - lo))
+
+
+def test_compiled_dict_and_model_agree():
+    raw = json.loads((BENCH / "D5.json").read_text()) if (BENCH / "D5.json").exists() else None
+    if raw is None:
+        pytest.skip("benchmark files not available")
+    a = compile_domain(raw["domain"])
+    b = compile_domain(load_bench("D5", as_spec=False).domain)
+    x = np.random.default_rng(9).uniform(-1.2, 1.2, size=(1000, 3))
+    np.testing.assert_array_equal(a(x), b(x))
+
+
+def test_d2_leaf_tags():
+    f = compile_domain(load_bench("D2").domain)
+    assert f.tag_names == {1: "cube", 2: "cut"}
+    x = np.array([[0.0, 0.0, -1.0], [0.1, 0.2, 0.3]])
+    x[1] = [1, 1, 1] - 1.2 * np.array([1, 1, 1]) / np.sqrt(3)
+    _, _, leaf = f.eval_leaf(x)
+    np.testing.assert_array_equal(f.leaf_tags[leaf], [1, 2])
+
+
+def test_d4_d7_names():
+    assert [leaf.name for leaf in compile_domain(load_bench("D4").domain).leaves] == [
+        "ellipsoid_a",
+        "ellipsoid_b",
+    ]
+    f7 = compile_domain(load_bench("D7").domain)
+    assert f7.n_leaves == 9 and len(f7.tag_names) == 9
+    assert f7.tag_names[1] == "plate" and f7.tag_names[9] == "bore"
+
+
+def test_compile_errors_name_the_path():
+    bad = {"type": "union", "children": [{"type": "sphere", "center": [0, 0, 0], "radius": -1}]}
+    with pytest.raises(SpecError) as err:
+        compile_domain(bad)
+    assert err.value.errors[0][0] == "domain.children[0]"
+    with pytest.raises(SpecError) as err:
+        compile_domain({"type": "twist", "axis": "z", "rate": 1, "child": {"type": "blob"}})
+    assert err.value.errors[0][0] == "domain.child"
+    with pytest.raises(SpecError) as err:
+        compile_domain(
+            {"type": "cylinder", "center": [0, 0, 0], "axis": [0, 0, 0], "radius": 1, "height": 1}
+        )
+    assert "axis" in str(err.value)
+    with pytest.raises(SpecError) as err:
+        compile_domain({"type": "box", "center": [0, 0, 0]})
+    assert err.value.errors[0][0] == "domain.size"
