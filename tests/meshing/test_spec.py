@@ -23,6 +23,7 @@ from meshing.spec import (
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 BENCH = sorted((SHARED / "bench").glob("D*.json"))
+EXAMPLES = sorted((Path(__file__).resolve().parents[2] / "examples").glob("*.json"))
 
 SPHERE = {"type": "sphere", "center": [0, 0, 0], "radius": 1}
 
@@ -119,6 +120,19 @@ def test_benchmark_files_parse(path):
     assert parsed == parse_job(path.read_text())
     assert parsed == parse_job(json.loads(path.read_text()))
     assert parsed == parse_job(parsed.model_dump(mode="json"))
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+def test_examples_parse(path):
+    parsed = parse_job(path)
+    assert parse_job(parsed.model_dump(mode="json")) == parsed
+    bench = SHARED / "bench" / (path.stem.split("_")[0] + ".json")
+    if bench.exists():
+        assert parsed == parse_job(bench), "examples/D*.json are copies of the benchmark jobs"
+
+
+def test_examples_include_the_benchmark_cases():
+    assert {p.stem.split("_")[0] for p in EXAMPLES} >= {f"D{i}" for i in range(1, 8)}
 
 
 @pytest.mark.skipif(not BENCH, reason="shared/bench is not beside the repository")
