@@ -572,7 +572,7 @@ def _area_weighted_points(
 
 
 def _newton_to_surface(
-    f: ImplicitLike, x: FloatArray, h: float, steps: int = 8, rel: float = 1e-6
+    f: ImplicitLike, x: FloatArray, h: float, steps: int = 20, rel: float = 1e-6
 ) -> tuple[FloatArray, np.ndarray]:
     """Newton steps ``x -= u g / |g|^2`` onto ``u = 0``; converged when ``|u|/|g| <= rel h``."""
     x = x.copy()

@@ -418,3 +418,18 @@ def test_quality_report_sizing_callable():
     assert 0 < r.proximity_max_h < 0.2
     assert r.normal_share_090 == 1.0
     assert r.n_sharp_edges == 0
+
+
+def test_surface_distance_exact_cube_and_pushed_corner():
+    n = 6
+    h = 1 / (n - 1)
+    p, t = cube_delaunay(n)
+    faces, _ = q.boundary_faces(t)
+    d = q.surface_distance(p, faces, Box(), h, n_samples=4000)
+    assert d["two_sided_max"] < 1e-12
+    # the corner vertex pushed 0.1 inward along the diagonal is 0.1 from every side it touches
+    p[np.flatnonzero(np.all(p == 1, axis=1))[0]] -= 0.1
+    d = q.surface_distance(p, faces, Box(), h, n_samples=4000)
+    np.testing.assert_allclose(d["mesh_to_surface_max"], 0.1 / h, atol=1e-12, rtol=0)
+    # and the true corner region is left off the mesh, far above the exact cube's 1e-15
+    assert d["surface_to_mesh_max"] > 0.2
