@@ -15,6 +15,7 @@ benchmark scores sharp-edge recovery and geometric fidelity with (``../shared/be
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from typing import Any, Protocol
@@ -804,7 +805,10 @@ class QualityReport(BaseModel):
 
 
 def _plain(x: Any) -> Any:
-    """numpy scalars/arrays -> Python values, non-finite floats -> None (JSON-safe)."""
+    """numpy scalars/arrays -> Python values, dataclasses -> dicts, non-finite floats -> None,
+    anything else that JSON cannot hold -> its ``str`` (so the report always serializes)."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _plain(dataclasses.asdict(x))
     if isinstance(x, Mapping):
         return {str(k): _plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -815,7 +819,9 @@ def _plain(x: Any) -> Any:
         x = x.item()
     if isinstance(x, float) and not math.isfinite(x):
         return None
-    return x
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    return str(x)
 
 
 def _finite(x: float) -> float | None:

@@ -380,7 +380,10 @@ def test_quality_report_cube():
     n = 6
     p, t = cube_delaunay(n)
     faces, _ = q.boundary_faces(t)
-    stats = {"organize": {"iterations": np.int64(12), "seconds": np.float64(0.5)}}
+    stats = {
+        "organize": {"iterations": np.int64(12), "seconds": np.float64(0.5)},
+        "seed": {"box": np.array([0.0, 1.0]), "bad": float("inf"), "note": Sphere(2.0)},
+    }
     r = q.quality_report(p, t, faces, Box(), h=1 / (n - 1), stats=stats, chi_target=1)
     assert r.n_tets == len(t) and r.n_vertices == len(p) and r.n_boundary_faces == len(faces)
     assert sum(r.dihedral_histogram) == 6 * len(t) and len(r.dihedral_histogram) == 180
@@ -394,7 +397,9 @@ def test_quality_report_cube():
     assert r.proximity_max_h < 1e-12 and r.normal_share_095 == 1.0
     assert r.n_sharp_edges == 12 * (n - 1) and abs(r.sharp_edge_length - 12) < 1e-12
     assert 0.5 < r.edge_length_mean_h < 2.0
-    assert r.stages == {"organize": {"iterations": 12, "seconds": 0.5}}
+    assert r.stages["organize"] == {"iterations": 12, "seconds": 0.5}
+    assert r.stages["seed"]["box"] == [0.0, 1.0] and r.stages["seed"]["bad"] is None
+    assert isinstance(r.stages["seed"]["note"], str)
     back = q.QualityReport.model_validate(json.loads(r.model_dump_json()))
     assert back == r
 
