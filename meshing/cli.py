@@ -319,16 +319,16 @@ def mesh(
         raise
     reporter.close()
 
+    written: list[Path] = []
     for fmt, path in targets.items():
-        write_mesh(path, result, fmt)
+        written += write_mesh(path, result, fmt) or [path]
     if report is not None:
         report.write_text(json.dumps(result.report, indent=2) + "\n")
 
     rep = result.report
-    written = ", ".join(str(p) for p in targets.values())
     click.echo(
-        f"{written}: {len(result.points):,} vertices, {len(result.tets):,} tets, "
+        f"{len(result.points):,} vertices, {len(result.tets):,} tets, "
         f"dihedral min {_num(rep.get('dihedral_min_deg'), '.1f')} "
         f"max {_num(rep.get('dihedral_max_deg'), '.1f')} deg, "
-        f"{time.perf_counter() - started:.1f} s"
+        f"{time.perf_counter() - started:.1f} s: {', '.join(map(str, written))}"
     )
