@@ -5,6 +5,9 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,9 +24,10 @@ from meshing.spec import (
     parse_job,
 )
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared"
+ROOT = Path(__file__).resolve().parents[2]
+SHARED = ROOT.parent / "shared"
 BENCH = sorted((SHARED / "bench").glob("D*.json"))
-EXAMPLES = sorted((Path(__file__).resolve().parents[2] / "examples").glob("*.json"))
+EXAMPLES = sorted((ROOT / "examples").glob("*.json"))
 
 SPHERE = {"type": "sphere", "center": [0, 0, 0], "radius": 1}
 
@@ -453,3 +457,39 @@ def test_node_count_includes_sizing_regions():
     err = rejected(doc)
     assert err.errors[0][0] == "sizing.fields[0].region"
     assert err.code == "too_many_nodes"
+
+
+# --- the package's lazy re-exports -------------------------------------------------------------
+
+
+def test_import_meshing_is_cheap():
+    code = (
+        "import sys, meshing; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('numpy', 'scipy', 'numba', 'pydantic', 'meshio', 'meshing')))"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    assert out.stdout.strip() == "['meshing']"
+
+
+def test_reexports_of_spec_and_errors():
+    import meshing
+    from meshing import errors, spec
+
+    assert meshing.MeshJob is spec.MeshJob and meshing.parse_job is spec.parse_job
+    assert meshing.SpecError is errors.SpecError and meshing.MeshingError is errors.MeshingError
+    assert set(meshing.__all__) <= set(dir(meshing))
+    with pytest.raises(AttributeError):
+        meshing.no_such_name  # noqa: B018
+
+
+def test_reexports_of_pipeline_and_io():
+    from meshing import MeshResult, generate, write_mesh
+    from meshing.io import write_mesh as io_write_mesh
+    from meshing.pipeline import MeshResult as PipelineResult
+    from meshing.pipeline import generate as pipeline_generate
+
+    assert (generate, MeshResult, write_mesh) == (pipeline_generate, PipelineResult, io_write_mesh)
