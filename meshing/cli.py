@@ -158,8 +158,7 @@ class _Reporter:
             self.bar = tqdm(
                 total=100,
                 file=sys.stderr,
-                bar_format="{desc:>8}: {percentage:3.0f}%|{bar:24}| {elapsed}<{remaining} "
-                "{postfix}",
+                bar_format="{desc:>8}: {percentage:3.0f}%|{bar:24}| {elapsed}<{remaining}{postfix}",
                 dynamic_ncols=True,
             )
         self.bar.set_description_str(p.stage, refresh=False)
