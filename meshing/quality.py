@@ -451,13 +451,14 @@ def point_triangle_distance(
     safe = np.where(den > 0, den, 1.0)
     v = vb / safe
     w = vc / safe
-    proj = a + v[:, None] * ab + w[:, None] * ac
-    d_in = _norm(x - proj)
-    d_edges = np.minimum(
-        np.minimum(point_segment_distance(x, a, b), point_segment_distance(x, b, c)),
-        point_segment_distance(x, c, a),
+    out = _norm(ap - v[:, None] * ab - w[:, None] * ac)
+    o = np.flatnonzero(~inside)  # closest point on the rim: the nearest of the three edges
+    xo, ao, bo, co = x[o], a[o], b[o], c[o]
+    out[o] = np.minimum(
+        np.minimum(point_segment_distance(xo, ao, bo), point_segment_distance(xo, bo, co)),
+        point_segment_distance(xo, co, ao),
     )
-    return np.where(inside, d_in, d_edges)
+    return out
 
 
 def _segment_samples(p0: FloatArray, p1: FloatArray, step: float) -> tuple[FloatArray, IntArray]:
@@ -609,10 +610,13 @@ def _distance_to_triangles(
     d = point_triangle_distance(rep, tri[fi, 0], tri[fi, 1], tri[fi, 2]).reshape(len(x), k)
     best = d.min(axis=1)
     redo = np.flatnonzero((dc[:, -1] <= best + rmax) & (k < len(faces)))
-    for i in redo:
-        cand = np.asarray(tree.query_ball_point(x[i], best[i] + rmax), dtype=np.int64)
-        xi = np.repeat(x[i : i + 1], len(cand), axis=0)
-        best[i] = point_triangle_distance(xi, tri[cand, 0], tri[cand, 1], tri[cand, 2]).min()
+    if len(redo):
+        hits = tree.query_ball_point(x[redo], best[redo] + rmax)
+        sizes = np.fromiter((len(c) for c in hits), dtype=np.int64, count=len(redo))
+        who = np.repeat(redo, sizes)
+        cand = np.concatenate([np.asarray(c, dtype=np.int64) for c in hits])
+        dd = point_triangle_distance(x[who], tri[cand, 0], tri[cand, 1], tri[cand, 2])
+        np.minimum.at(best, who, dd)
     return best
 
 
@@ -686,7 +690,7 @@ def surface_distance(
     xs, ok = _newton_to_surface(f, np.concatenate([x_near, x_shell]), h)
     xs = xs[ok]
     if len(xs):
-        d_s = _distance_to_triangles(xs, points, faces, k=8) / h
+        d_s = _distance_to_triangles(xs, points, faces, k=4) / h
         s2m_max, s2m_rms = float(d_s.max()), float(np.sqrt(np.mean(d_s**2)))
     else:
         s2m_max = s2m_rms = float("nan")
