@@ -114,6 +114,14 @@ class Implicit:
         """Depth-first list of ``(primitive, resolved name or None)``."""
         raise NotImplementedError
 
+    def lipschitz(self, lo: FloatArray, hi: FloatArray) -> float:
+        """Upper bound of ``|grad u|`` on the box ``[lo, hi]`` (``inf`` when unknown).
+
+        ``|u(x) - u(y)| <= L |x - y|`` inside the box; the voxel topology estimate uses it to
+        decide the sign of whole blocks of cells from one value.
+        """
+        return np.inf
+
     # --- public API ---------------------------------------------------------------------------
     @property
     def n_leaves(self) -> int:

@@ -55,17 +55,21 @@ class Boolean(Implicit):
             for prim, nm in child._leaf_specs
         ]
 
-    def _reduce(self, vals: FloatArray) -> FloatArray:
-        return vals.max(axis=1) if self.mode == "max" else vals.min(axis=1)
+    def lipschitz(self, lo, hi):
+        return max(c.lipschitz(lo, hi) for c in self.children)
 
     def _argext(self, vals: FloatArray):
         return np.argmax(vals, axis=1) if self.mode == "max" else np.argmin(vals, axis=1)
 
     def _value(self, x):
-        vals = np.stack(
-            [s * c._value(x) for c, s in zip(self.children, self.signs, strict=True)], axis=1
-        )
-        return self._reduce(vals)
+        acc = np.maximum if self.mode == "max" else np.minimum
+        u = None
+        for c, s in zip(self.children, self.signs, strict=True):
+            v = c._value(x)
+            if s < 0:
+                np.negative(v, out=v)
+            u = v if u is None else acc(u, v, out=u)
+        return u
 
     def _grad(self, x):
         res = [c._grad(x) for c in self.children]

@@ -60,6 +60,16 @@ def _radial(x: FloatArray, c: FloatArray, a: FloatArray, e_perp: FloatArray):
     return t, r, wr
 
 
+def _axial(x: FloatArray, c: FloatArray, a: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Axial coordinate ``t (n,)`` and radius ``r (n,)``, value path only (no ``w`` array)."""
+    d = x - c
+    t = d @ a
+    r2 = np.einsum("ij,ij->i", d, d)
+    r2 -= t * t
+    np.maximum(r2, 0.0, out=r2)
+    return t, np.sqrt(r2, out=r2)
+
+
 class Primitive(Implicit):
     """A primitive: one leaf, the maximum of its smooth pieces."""
 
@@ -71,6 +81,11 @@ class Primitive(Implicit):
 
     def _pieces(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         raise NotImplementedError
+
+    def lipschitz(self, lo, hi):
+        # every primitive here is a max of pieces with |grad| <= 1 (the ellipsoid's
+        # min(a) (x/a^2)/|x/a| included, since |x/a^2| <= |x/a| / min(a))
+        return 1.0
 
     def _value(self, x: FloatArray) -> FloatArray:
         return self._pieces(x)[0].max(axis=1)
@@ -167,11 +182,11 @@ class Cylinder(Primitive):
         self._perp = perpendicular(self.axis)
 
     def _value(self, x):
-        d = x - self.center
-        t = d @ self.axis
-        w = d - t[:, None] * self.axis
-        r = np.sqrt(np.einsum("ij,ij->i", w, w))
-        return np.maximum(r - self.radius, np.abs(t) - self.height / 2.0)
+        t, r = _axial(x, self.center, self.axis)
+        r -= self.radius
+        np.abs(t, out=t)
+        t -= self.height / 2.0
+        return np.maximum(r, t, out=r)
 
     def _pieces(self, x):
         t, r, wr = _radial(x, self.center, self.axis, self._perp)
@@ -209,10 +224,7 @@ class Cone(Primitive):
         return (h * r + rad * t - rad * h) / self._slant
 
     def _value(self, x):
-        d = x - self.base
-        t = d @ self.axis
-        w = d - t[:, None] * self.axis
-        r = np.sqrt(np.einsum("ij,ij->i", w, w))
+        t, r = _axial(x, self.base, self.axis)
         return np.maximum(self._lateral(t, r), -t)
 
     def _pieces(self, x):
@@ -245,11 +257,9 @@ class Torus(Primitive):
         self._perp = perpendicular(self.axis)
 
     def _value(self, x):
-        d = x - self.center
-        t = d @ self.axis
-        w = d - t[:, None] * self.axis
-        r = np.sqrt(np.einsum("ij,ij->i", w, w))
-        return np.hypot(r - self.major, t) - self.minor
+        t, r = _axial(x, self.center, self.axis)
+        r -= self.major
+        return np.hypot(r, t) - self.minor
 
     def _pieces(self, x):
         t, r, wr = _radial(x, self.center, self.axis, self._perp)

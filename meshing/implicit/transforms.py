@@ -71,6 +71,9 @@ class Translate(Transform):
         lo, hi = self.child.bounds()
         return lo + self.offset, hi + self.offset
 
+    def lipschitz(self, lo, hi):
+        return self.child.lipschitz(lo - self.offset, hi - self.offset)
+
 
 def rotation_matrix(axis: npt.ArrayLike, angle_deg: float) -> FloatArray:
     """(3, 3) right-handed rotation by ``angle_deg`` degrees about ``axis`` (Rodrigues)."""
@@ -129,6 +132,9 @@ class Rotate(Transform):
         lo, hi = self.child.bounds()
         return affine_box(self.matrix, self.center, lo, hi)
 
+    def lipschitz(self, lo, hi):
+        return self.child.lipschitz(*affine_box(self.matrix.T, self.center, lo, hi))
+
 
 class Scale(Transform):
     """Uniform scaling about the origin: ``factor * u(y / factor)`` (keeps ``|g|``)."""
@@ -149,6 +155,9 @@ class Scale(Transform):
     def bounds(self):
         lo, hi = self.child.bounds()
         return lo * self.factor, hi * self.factor
+
+    def lipschitz(self, lo, hi):
+        return self.child.lipschitz(lo / self.factor, hi / self.factor)
 
 
 _TWIST_AXES = {"x": (1, 2, 0), "y": (2, 0, 1), "z": (0, 1, 2)}
@@ -203,18 +212,25 @@ class Twist(Transform):
         out[..., it] = gt + self.k * (xq * gp - xp * gq)
         return out
 
-    def bounds(self):
-        lo, hi = self.child.bounds()
+    def _disc_box(self, lo, hi):
+        """Box containing ``[lo, hi]`` rotated by any angle about the axis."""
         ip, iq, it = self.perm
         out_lo, out_hi = np.zeros(3), np.zeros(3)
         out_lo[it], out_hi[it] = lo[it], hi[it]
-        if self.k == 0.0:
-            out_lo[[ip, iq]], out_hi[[ip, iq]] = lo[[ip, iq]], hi[[ip, iq]]
-            return out_lo, out_hi
-        corners_p = np.array([lo[ip], hi[ip]])
-        corners_q = np.array([lo[iq], hi[iq]])
         with np.errstate(invalid="ignore"):
-            rad = float(np.max(np.hypot(corners_p[:, None], corners_q[None, :])))
+            rad = float(np.max(np.hypot(np.array([lo[ip], hi[ip]])[:, None], [lo[iq], hi[iq]])))
         out_lo[ip] = out_lo[iq] = -rad
         out_hi[ip] = out_hi[iq] = rad
-        return out_lo, out_hi
+        return out_lo, out_hi, rad
+
+    def lipschitz(self, lo, hi):
+        child_lo, child_hi, rad = self._disc_box(lo, hi)
+        kr = abs(self.k) * rad
+        sigma = 0.5 * (kr + np.sqrt(kr * kr + 4.0))
+        return sigma * self.child.lipschitz(child_lo, child_hi)
+
+    def bounds(self):
+        lo, hi = self.child.bounds()
+        if self.k == 0.0:
+            return lo.copy(), hi.copy()
+        return self._disc_box(lo, hi)[:2]
