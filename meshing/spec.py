@@ -509,34 +509,37 @@ def _locate(loc: tuple[int | str, ...]) -> tuple[str, type[BaseModel] | None]:
     return path or "$", owner
 
 
+# Messages of pydantic error types that need no context but the offending value.
+_PLAIN_MESSAGES = {
+    "finite_number": "must be a finite number",
+    "float_type": "must be a number",
+    "int_type": "must be an integer",
+    "bool_type": "must be true or false",
+    "string_type": "must be a string",
+    "list_type": "must be an array",
+    "tuple_type": "must be an array",
+    "model_type": "must be an object",
+    "model_attributes_type": "must be an object",
+    "dict_type": "must be an object",
+}
+_COMPARISONS = {
+    "greater_than": ">",
+    "greater_than_equal": ">=",
+    "less_than": "<",
+    "less_than_equal": "<=",
+}
+
+
 def _message(err: Any, owner: type[BaseModel] | None) -> tuple[str, str]:
     """``(suffix to the path, message)`` for one pydantic error dict."""
     kind, ctx, value = err["type"], err.get("ctx") or {}, err.get("input")
     got = f" (got {_got(value)})"
     node_types = ", ".join(NODE_TYPES)
-    simple = {
-        "finite_number": "must be a finite number",
-        "float_type": "must be a number",
-        "int_type": "must be an integer",
-        "bool_type": "must be true or false",
-        "string_type": "must be a string",
-        "list_type": "must be an array",
-        "tuple_type": "must be an array",
-        "model_type": "must be an object",
-        "model_attributes_type": "must be an object",
-        "dict_type": "must be an object",
-    }
-    bounds = {
-        "greater_than": ">",
-        "greater_than_equal": ">=",
-        "less_than": "<",
-        "less_than_equal": "<=",
-    }
-    if kind in simple:
-        return "", simple[kind] + got
-    if kind in bounds:
+    if kind in _PLAIN_MESSAGES:
+        return "", _PLAIN_MESSAGES[kind] + got
+    if kind in _COMPARISONS:
         limit = _got(next(iter(ctx.values())))
-        return "", f"must be {bounds[kind]} {limit}{got}"
+        return "", f"must be {_COMPARISONS[kind]} {limit}{got}"
     if kind == "missing":
         return "", "is required"
     if kind == "extra_forbidden":
@@ -571,8 +574,7 @@ def _spec_error(exc: ValidationError) -> SpecError:
     for err in exc.errors(include_url=False):
         path, owner = _locate(tuple(err["loc"]))
         suffix, message = _message(err, owner)
-        path = path + suffix if path != "$" else suffix.lstrip(".") or "$"
-        errors.append((path, message))
+        errors.append((path + suffix, message))
     first_path, first_message = errors[0]
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     return SpecError(f"{first_path}: {first_message}{more}", errors=errors)
