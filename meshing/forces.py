@@ -174,3 +174,27 @@ def tangential(force: FloatArray, grad: FloatArray, mask: IntArray) -> FloatArra
     g2 = np.maximum(np.einsum("ij,ij->i", g, g), 1e-300)
     out[mask] = q - g * (np.einsum("ij,ij->i", q, g) / g2)[:, None]
     return out
+
+
+def tangential_cone(force: FloatArray, normals: FloatArray, used: IntArray) -> FloatArray:
+    """The operator U near kinks: project onto the orthogonal complement of the span of the
+    active unit normals (one normal: the tangent plane; two: the edge tangent; three
+    independent ones: zero).
+
+    force : (b, 3) float, at boundary vertices
+    normals : (b, K, 3) float, gradients of the active pieces (any length)
+    used : (b, K) bool, which entries of ``normals`` are active
+    returns : (b, 3) float
+    """
+    out = force.copy()
+    basis = np.zeros_like(normals)
+    for k in range(normals.shape[1]):
+        v = np.where(used[:, k, None], normals[:, k], 0.0)
+        for j in range(k):
+            v = v - basis[:, j] * np.einsum("ij,ij->i", v, basis[:, j])[:, None]
+        vn = np.sqrt(np.einsum("ij,ij->i", v, v))
+        # a normal within ~8 degrees of the span of the previous ones adds no direction
+        keep = vn > 0.15 * np.sqrt(np.einsum("ij,ij->i", normals[:, k], normals[:, k]))
+        basis[:, k] = np.where(keep[:, None], v / np.maximum(vn, 1e-300)[:, None], 0.0)
+        out = out - basis[:, k] * np.einsum("ij,ij->i", out, basis[:, k])[:, None]
+    return out

@@ -31,6 +31,8 @@ FLAT_MIN_DIHEDRAL = 10.0
 FLAT_MAX_DIHEDRAL = 170.0
 FLAT_NEAR = 0.25
 """Rule V applies when u > -0.25 M f |g| at the centroid or a vertex."""
+EXPOSE_LIMIT = 0.4
+"""Rules III-V never expose an interior vertex deeper than this (units of M f)."""
 
 
 @dataclass
@@ -69,35 +71,55 @@ def _norm(v: FloatArray) -> FloatArray:
     return np.sqrt(np.einsum("...i,...i->...", v, v))
 
 
+def face_vertex_marks(points: FloatArray, faces: IntArray, value: Callable) -> IntArray:
+    """Rule II marks (D12) of each face's vertices.
+
+    Vertex v of a face is marked when u > 0 at a sample of the segment from v to the face
+    incentre (t = 1/4, 1/2, 3/4 and the incentre itself).
+
+    faces : (k, 3) int
+    value : callable (j, 3) -> (j,), u
+    returns : (k, 3) bool, one flag per face vertex in the order of ``faces``
+    """
+    k = len(faces)
+    if k == 0:
+        return np.zeros((0, 3), dtype=bool)
+    fv = points[faces]  # (k, 3, 3)
+    # the side opposite vertex j lies between the other two
+    side = _norm(fv[:, [1, 2, 0]] - fv[:, [2, 0, 1]])  # (k, 3)
+    incentre = np.einsum("kj,kji->ki", side, fv) / np.maximum(side.sum(axis=1), 1e-300)[:, None]
+    t = BRIDGE_SAMPLES[None, None, :, None]
+    seg = fv[:, :, None, :] + t * (incentre[:, None, None, :] - fv[:, :, None, :])
+    u_seg = value(seg.reshape(-1, 3)).reshape(k, 3, len(BRIDGE_SAMPLES))
+    u_inc = value(incentre)
+    return (u_seg > 0.0).any(axis=2) | (u_inc > 0.0)[:, None]
+
+
 def bridge_flags(points: FloatArray, tets: IntArray, value: Callable) -> IntArray:
     """Rule II (D12) for each tet: is it a bridge?
 
-    For each face, each of its vertices v is marked when u > 0 at one of the samples on the
-    segment from v to the face incentre. The tet is a bridge when a vertex has 3 marks or at
-    least two vertices have 2 or more.
+    Each face shared by two tets is sampled once. The tet is a bridge when one of its vertices
+    has 3 marks (one per face it lies on) or at least two vertices have 2 or more.
 
-    value : callable (k, 3) -> (k,), u
+    value : callable (j, 3) -> (j,), u
     returns : (m,) bool
     """
     m = len(tets)
     if m == 0:
         return np.zeros(0, dtype=bool)
-    p = points[tets]  # (m, 4, 3)
-    fv = p[:, FACE_TABLE]  # (m, 4 faces, 3 vertices, 3)
-    # side opposite vertex j of the face: between the other two
-    side = _norm(fv[:, :, [1, 2, 0]] - fv[:, :, [2, 0, 1]])  # (m, 4, 3)
-    incentre = (
-        np.einsum("mfj,mfji->mfi", side, fv) / np.maximum(side.sum(axis=2), 1e-300)[..., None]
-    )
-    t = BRIDGE_SAMPLES[None, None, None, :, None]
-    seg = fv[:, :, :, None, :] + t * (incentre[:, :, None, None, :] - fv[:, :, :, None, :])
-    u_seg = value(seg.reshape(-1, 3)).reshape(m, 4, 3, len(BRIDGE_SAMPLES))
-    u_inc = value(incentre.reshape(-1, 3)).reshape(m, 4)
-    mark = (u_seg > 0.0).any(axis=3) | (u_inc > 0.0)[:, :, None]  # (m, 4, 3)
+    n = int(tets.max()) + 1
+    tri = np.sort(tets[:, FACE_TABLE], axis=2).reshape(-1, 3)  # (4m, 3) sorted triples
+    key = (tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2]
+    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    marks = face_vertex_marks(points, tri[first], value)[inv].reshape(m, 4, 3)
     count = np.zeros((m, 4), dtype=np.int64)
     for f in range(4):
+        # the tet's local vertices of face f, and where each sits in the sorted triple
+        glob = tets[:, FACE_TABLE[f]]  # (m, 3)
+        srt = np.sort(glob, axis=1)
         for j in range(3):
-            count[:, FACE_TABLE[f, j]] += mark[:, f, j]
+            pos = (srt == glob[:, j : j + 1]).argmax(axis=1)
+            count[:, FACE_TABLE[f, j]] += marks[np.arange(m), f, pos]
     return (count == 3).any(axis=1) | ((count >= 2).sum(axis=1) >= 2)
 
 
@@ -176,7 +198,7 @@ def sculpt(
     # Candidates: tets that some rule could remove (all others are too deep for II-V).
     shallow = dist_c > -eps_hat * sc * np.maximum(1.0, rho)
     near = (dv[T] > -FLAT_NEAR * sv[T]).any(axis=1) | (dist_c > -FLAT_NEAR * sc)
-    reach = (dv[T] > -2.0 * maxlen[:, None]).any(axis=1)
+    reach = (dv[T] > -1.1 * maxlen[:, None]).any(axis=1)
     cand = shallow | near | reach
 
     bridge = np.zeros(m, dtype=bool)
@@ -187,7 +209,10 @@ def sculpt(
     enters = np.ones((m, 4), dtype=bool)
     idx = np.flatnonzero(cand)
     enters[idx] = enters_tet(points, T[idx], ghat)
-    guarded = deep_v[T] & ~enters  # (m, 4): removal would expose this deep vertex wrongly
+    # (m, 4): removing the tet would expose this vertex wrongly: deep with an outward
+    # direction that misses the tet (D13), or deeper than EXPOSE_LIMIT M f whatever its
+    # direction (a dent no later projection repairs without distortion)
+    guarded = (deep_v[T] & ~enters) | (dv[T] < -EXPOSE_LIMIT * sv[T])
 
     dmin, dmax = np.full(m, 90.0), np.full(m, 90.0)
     idx = np.flatnonzero(near)

@@ -1,0 +1,382 @@
+"""Self-organization of the mesh vertices (ALGORITHM.md sections 5 and 6; paper, section 2).
+
+The loop, numbered as in the specification:
+
+1. seed a BCC lattice inside the domain, thinned by the sizing field (D16, C3);
+2. Delaunay-triangulate when displacements call for it (D4), orient, sculpt (rules I-V);
+3. compute the forces F = U(w_e F_e + w_ee F_ee + w_vf F_vf) + w_b F_b;
+4. step ``tau = min(1/2, 1/(2 F_max))`` and project back: p <- V(p + tau F) (D8, D11);
+5. every 10 iterations (and every iteration once F_max < 0.3) test the termination criteria
+   (a)-(d) on a fresh triangulation; when they hold, halve eps_hat once (D17), then stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from meshing._typing import FloatArray, IntArray
+from meshing.delaunay import (
+    FACE_TABLE,
+    boundary_face_mask,
+    delaunay,
+    oriented_boundary_faces,
+    signed_volumes6,
+    unique_edges,
+)
+from meshing.errors import MeshingError
+from meshing.forces import (
+    W_B,
+    W_E,
+    W_EE,
+    W_VF,
+    edge_edge_force,
+    edge_force,
+    sharpening_force,
+    tangential_cone,
+    vertex_face_force,
+)
+from meshing.implicit.project import project
+from meshing.sculpt import SculptStats, dihedral_extremes, sculpt
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class OrganizeParams:
+    """Parameters of the self-organization (ALGORITHM.md section 0)."""
+
+    f_scale: float = 1.2
+    """Strut pre-compression: M = f_scale * h (D2)."""
+    eps_hat: float = 0.1
+    """Relative geometric tolerance eps_b / (M f), halved once at the end (D1, D17)."""
+    ttol: float = 0.1
+    """Retriangulate when a vertex moved more than ttol * M f since the last one (D4)."""
+    c_b: float = 1.0
+    """Normal criterion (6): cos >= 1 - c_b * eps_hat (D5)."""
+    proj_cap: float = 0.25
+    """Cap of the projection move per iteration, in units of M f (D8)."""
+    kink_band: float = 0.2
+    """Pieces of u within kink_band * M of the extreme count as active for U (units of M)."""
+    w_b: float = W_B
+    """Weight of the sharpening force (C1: 5)."""
+    max_iterations: int = 200
+    check_every: int = 10
+    check_below_fmax: float = 0.3
+    sliver_angle: float = 10.0
+    sliver_share: float = 0.01
+    needle_radius_edge: float = 3.0
+
+
+@dataclass
+class Criteria:
+    """The termination criteria (a)-(d) of ALGORITHM.md section 6 at one check."""
+
+    iteration: int
+    chi: int
+    chi_ok: bool
+    proximity_fail: int
+    normal_fail: int
+    slivers: int
+    needles: int
+    inverted: int
+    slivers_ok: bool
+    min_dihedral: float
+    max_dihedral: float
+
+    @property
+    def ok(self) -> bool:
+        return (
+            self.chi_ok and self.proximity_fail == 0 and self.normal_fail == 0 and self.slivers_ok
+        )
+
+
+@dataclass
+class Organized:
+    """Result of the self-organization."""
+
+    points: FloatArray
+    tets: IntArray
+    iterations: int
+    converged: bool
+    halved: bool
+    retriangulations: int
+    criteria: list[Criteria] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    sculpt: dict[str, int] = field(default_factory=dict)
+
+
+def bcc_lattice(lo: FloatArray, hi: FloatArray, spacing: float) -> FloatArray:
+    """Body-centred cubic lattice covering the box [lo, hi] (D16).
+
+    returns : (n, 3) float
+    """
+    axes = [np.arange(lo[k], hi[k] + 0.5 * spacing, spacing) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    return np.concatenate([grid, grid + 0.5 * spacing])
+
+
+def initial_points(f, sizing, lo, hi, params: OrganizeParams, rng) -> FloatArray:
+    """Seed points: BCC at spacing h_min, points within 2 eps_b of the boundary or outside
+    removed, the rest kept with probability (h_min / h(p))^3 (C3).
+    """
+    h_min = sizing.h_min
+    pad = sizing.h_max
+    p = bcc_lattice(np.asarray(lo) - pad, np.asarray(hi) + pad, h_min)
+    chunks = []
+    for part in np.array_split(p, max(1, len(p) // 200_000)):
+        u, g = f.eval(part)
+        gn = np.sqrt(np.einsum("ij,ij->i", g, g))
+        hloc = sizing(part)
+        keep = u < -2.0 * params.eps_hat * params.f_scale * hloc * gn
+        keep &= rng.random(len(part)) < (h_min / hloc) ** 3
+        chunks.append(part[keep])
+    return np.concatenate(chunks)
+
+
+def _solid_euler(tets: IntArray, n: int) -> int:
+    """V - E + F - T over the entities of the kept tets."""
+    if len(tets) == 0:
+        return 0
+    nv = len(np.unique(tets))
+    ne = len(unique_edges(tets, n)[0])
+    f = np.sort(tets[:, FACE_TABLE].reshape(-1, 3), axis=1)
+    nf = len(np.unique((f[:, 0] * n + f[:, 1]) * n + f[:, 2]))
+    return int(nv - ne + nf - len(tets))
+
+
+def _radius_edge(points: FloatArray, tets: IntArray) -> FloatArray:
+    """Circumradius over shortest edge of every tet."""
+    p = points[tets]
+    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    vol6 = np.einsum("ij,ij->i", a, np.cross(b, c))
+    num = (
+        np.einsum("ij,ij->i", a, a)[:, None] * np.cross(b, c)
+        + np.einsum("ij,ij->i", b, b)[:, None] * np.cross(c, a)
+        + np.einsum("ij,ij->i", c, c)[:, None] * np.cross(a, b)
+    )
+    R = np.sqrt(np.einsum("ij,ij->i", num, num)) / np.maximum(2.0 * np.abs(vol6), 1e-300)
+    d = p[:, [1, 2, 3, 2, 3, 3]] - p[:, [0, 0, 0, 1, 1, 2]]
+    lmin = np.sqrt(np.einsum("mki,mki->mk", d, d)).min(axis=1)
+    return R / np.maximum(lmin, 1e-300)
+
+
+def organize(
+    f,
+    sizing,
+    lo: FloatArray,
+    hi: FloatArray,
+    rng: np.random.Generator,
+    params: OrganizeParams = OrganizeParams(),
+    chi_target: int | None = None,
+    progress: Callable[..., None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+) -> Organized:
+    """Run the self-organization and return the sculpted mesh.
+
+    f : implicit function (``eval``, ``eval_active``, ``__call__``)
+    sizing : sizing field (``__call__(x) -> h(x)``, ``h_min``, ``h_max``)
+    lo, hi : (3,) float, a box that contains the domain
+    chi_target : Euler characteristic of the solid, criterion (a); ``None`` skips (a)
+    progress : called as ``progress(iteration, total, stats: dict)``
+    cancel : polled once per iteration; when it returns True, MeshingError('canceled')
+    """
+    t_start = time.perf_counter()
+    timings = {
+        "seed": 0.0,
+        "delaunay": 0.0,
+        "sculpt": 0.0,
+        "forces": 0.0,
+        "project": 0.0,
+        "criteria": 0.0,
+    }
+
+    def size(x: FloatArray) -> FloatArray:
+        return params.f_scale * sizing(x)
+
+    t0 = time.perf_counter()
+    P = initial_points(f, sizing, lo, hi, params, rng)
+    timings["seed"] = time.perf_counter() - t0
+    if len(P) < 4:
+        raise MeshingError(
+            f"the domain is too thin for h = {sizing.h_min:g}: only {len(P)} seed points fit "
+            "inside it; use a smaller h",
+            code="domain_too_thin",
+        )
+    log.info("seeded %d points", len(P))
+
+    eps_hat = params.eps_hat
+    halved = False
+    converged = False
+    criteria: list[Criteria] = []
+    sstats = SculptStats()
+    P_tri: FloatArray | None = None
+    T = np.zeros((0, 4), dtype=np.int64)
+    n_tri = 0
+    fmax = np.inf
+    min_dih = None
+    k = 0
+    for k in range(params.max_iterations):
+        if cancel is not None and cancel():
+            raise MeshingError("the job was canceled", code="canceled")
+        uv, gv = f.eval(P)
+        sv = size(P)
+        check_now = k % params.check_every == 0 or fmax < params.check_below_fmax
+        need = P_tri is None or check_now
+        if not need:
+            moved = np.sqrt(np.einsum("ij,ij->i", P - P_tri, P - P_tri)) / sv
+            need = moved.max() > params.ttol or (signed_volumes6(P, T) <= 0.0).any()
+        if need:
+            t0 = time.perf_counter()
+            T_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3)
+            timings["delaunay"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats)
+            timings["sculpt"] += time.perf_counter() - t0
+            P_tri = P.copy()
+            n_tri += 1
+            if len(T) == 0:
+                raise MeshingError(
+                    "sculpting removed every tetrahedron: the domain is thinner than the "
+                    f"mesh size h = {sizing.h_min:g}",
+                    code="domain_too_thin",
+                )
+            isb = boundary_face_mask(T, len(P))
+            faces, _ = oriented_boundary_faces(T, isb)
+            edges, _ = unique_edges(T, len(P))
+            if check_now:
+                t0 = time.perf_counter()
+                crit = _criteria(k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target)
+                criteria.append(crit)
+                min_dih = crit.min_dihedral
+                timings["criteria"] += time.perf_counter() - t0
+                if crit.ok:
+                    if halved:
+                        converged = True
+                        break
+                    eps_hat *= 0.5
+                    halved = True
+
+        t0 = time.perf_counter()
+        bmask = np.zeros(len(P), dtype=bool)
+        bmask[faces.ravel()] = True
+        bidx = np.flatnonzero(bmask)
+        if len(bidx):
+            ev = f.eval_active(P[bidx], params.kink_band * params.f_scale * sizing.h_min)
+        c = P[T].mean(axis=1)
+        rest_c = size(c)
+        rest_e = size(0.5 * (P[edges[:, 0]] + P[edges[:, 1]]))
+        F_rep = (
+            W_E * edge_force(P, edges, rest_e)
+            + W_EE * edge_edge_force(P, T, rest_c)
+            + W_VF * vertex_face_force(P, T, rest_c)
+        )
+        fc = P[faces].mean(axis=1)
+        _, g_fc = f.eval(fc)
+        F = F_rep.copy()
+        if len(bidx):
+            F[bidx] = tangential_cone(F_rep[bidx], ev.act_g, ev.act_leaf >= 0)
+        F += params.w_b * sharpening_force(P, faces, g_fc)
+        fmax = float((np.sqrt(np.einsum("ij,ij->i", F, F)) / sv).max())
+        tau = min(0.5, 0.5 / max(fmax, 1e-300))
+        P_new = P + tau * F
+        timings["forces"] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        u_new = f(P_new)
+        pmask = bmask | (u_new > 0.0)
+        pidx = np.flatnonzero(pmask)
+        if len(pidx):
+            sp = size(P_new[pidx])
+            P_new[pidx], _ = project(f, P_new[pidx], sp, max_move=params.proj_cap * sp)
+        P = P_new
+        timings["project"] += time.perf_counter() - t0
+
+        if progress is not None:
+            progress(
+                k + 1,
+                params.max_iterations,
+                {
+                    "vertices": len(P),
+                    "tets": len(T),
+                    "fmax": fmax,
+                    "min_dihedral": min_dih,
+                    "eps_hat": eps_hat,
+                },
+            )
+
+    # Final state: a fresh triangulation of the last positions.
+    uv, gv = f.eval(P)
+    sv = size(P)
+    t0 = time.perf_counter()
+    T_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3)
+    timings["delaunay"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats)
+    timings["sculpt"] += time.perf_counter() - t0
+    isb = boundary_face_mask(T, len(P))
+    faces, _ = oriented_boundary_faces(T, isb)
+    criteria.append(_criteria(k + 1, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target))
+
+    # Drop orphans and re-index.
+    used = np.unique(T)
+    remap = np.full(len(P), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    timings["total"] = time.perf_counter() - t_start
+    return Organized(
+        points=P[used],
+        tets=remap[T],
+        iterations=k + 1,
+        converged=converged,
+        halved=halved,
+        retriangulations=n_tri,
+        criteria=criteria,
+        timings=timings,
+        sculpt={
+            "outside": sstats.outside,
+            "bridge": sstats.bridge,
+            "shallow": sstats.shallow,
+            "flat": sstats.flat,
+            "passes": sstats.passes,
+        },
+    )
+
+
+def _criteria(k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target) -> Criteria:
+    """Evaluate the termination criteria (a)-(d) of ALGORITHM.md section 6."""
+    n = len(P)
+    chi = _solid_euler(T, n)
+    bverts = np.unique(faces)
+    gn = np.sqrt(np.einsum("ij,ij->i", gv, gv))
+    prox_fail = int((np.abs(uv[bverts]) > eps_hat * sv[bverts] * gn[bverts]).sum())
+    pa, pb, pc = P[faces[:, 0]], P[faces[:, 1]], P[faces[:, 2]]
+    nf = np.cross(pb - pa, pc - pa)
+    _, gc = f.eval((pa + pb + pc) / 3.0)
+    cosang = np.einsum("ij,ij->i", nf, gc) / np.maximum(
+        np.sqrt(np.einsum("ij,ij->i", nf, nf) * np.einsum("ij,ij->i", gc, gc)), 1e-300
+    )
+    normal_fail = int((cosang < 1.0 - params.c_b * eps_hat).sum())
+    dmin, dmax = dihedral_extremes(P, T)
+    sliver = dmin < params.sliver_angle
+    needles = int((sliver & (_radius_edge(P, T) > params.needle_radius_edge)).sum())
+    inverted = int((signed_volumes6(P, T) <= 0.0).sum())
+    n_sliver = int(sliver.sum())
+    return Criteria(
+        iteration=k,
+        chi=chi,
+        chi_ok=chi_target is None or chi == chi_target,
+        proximity_fail=prox_fail,
+        normal_fail=normal_fail,
+        slivers=n_sliver,
+        needles=needles,
+        inverted=inverted,
+        slivers_ok=n_sliver <= max(1, params.sliver_share * len(T))
+        and needles == 0
+        and inverted == 0,
+        min_dihedral=float(dmin.min()),
+        max_dihedral=float(dmax.max()),
+    )
