@@ -1,0 +1,158 @@
+"""Pre-flight estimate of a job: volume, boundary area, vertex count, and the limits.
+
+Runs before any meshing, in well under a second for the benchmark cases: the domain is sampled at
+``2^16`` scrambled Sobol points of its box grown by the band half-width ``b`` (a fixed scramble
+seed, so the estimate of a job never changes). From the samples:
+
+- ``volume = |sampled box| * share of samples inside the bounds with u < 0``;
+- ``area = |sampled box| * share of samples with |u|/|g| < b``, divided by ``2 b``, where
+  ``b = max(h_min, diameter / 100) / 2``;
+- ``vertices``: the expected size of the seed lattice of ALGORITHM.md section 5 (BCC with density
+  ``2 / h(x)^3``, points closer than ``2 eps_b = 2 eps_hat F_scale h(x)`` to the boundary removed),
+  i.e. ``N = 2 * integral over Omega of h^-3`` plus the (negative) boundary term of the removed
+  layer, about ``-2 * 0.24 * integral over the boundary of h^-2 dA``; both are sampled at once
+  as ``2 * integral of h^-3`` over the samples deeper than the layer. The self-organization
+  moves these points but neither adds nor removes any.
+
+Limits: an unbounded domain without ``options.bounds`` is refused (``SpecError`` at ``domain``),
+``h`` below ``1e-4`` of the box diameter is refused (``LimitError``, "h is too fine"), a box
+without any inside sample is refused (``EmptyDomainError``), and so is an estimate above
+``max_vertices`` (``LimitError``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.stats import qmc
+
+from meshing._typing import FloatArray
+from meshing.compile import compile_domain
+from meshing.errors import EmptyDomainError, LimitError, SpecError
+from meshing.sizing import sizing_from_spec
+
+__all__ = ["DEFAULT_MAX_VERTICES", "Estimate", "preflight"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_VERTICES = 1_000_000
+"""Default vertex cap."""
+SAMPLES_LOG2 = 16
+"""log2 of the number of Sobol samples."""
+MIN_H_REL = 1e-4
+"""Smallest accepted h relative to the diameter of the bounds."""
+SEED_LAYER = 2 * 0.1 * 1.2
+"""Removed seed layer ``2 eps_hat F_scale`` in units of h (ALGORITHM.md sections 0 and 5)."""
+LATTICE_DENSITY = 2.0
+"""Seed points per h^3 of a BCC lattice of spacing h."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Pre-flight figures of a job.
+
+    ``bounds = (min, max)`` is the box the mesher should use: ``options.bounds`` intersected with
+    the domain's own box, as two 3-tuples of floats.
+    """
+
+    volume: float
+    area: float
+    vertices: int
+    max_vertices: int
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+def _get(obj: Any, key: str, default: Any = None) -> Any:
+    if obj is None:
+        return default
+    return obj.get(key, default) if isinstance(obj, dict) else getattr(obj, key, default)
+
+
+def _bounds(f, options) -> tuple[FloatArray, FloatArray, bool]:
+    lo, hi = f.bounds()
+    given = _get(options, "bounds")
+    if given is not None:
+        glo = np.asarray(_get(given, "min"), dtype=np.float64)
+        ghi = np.asarray(_get(given, "max"), dtype=np.float64)
+        lo, hi = np.maximum(lo, glo), np.minimum(hi, ghi)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        msg = (
+            "the domain is unbounded (a halfspace not bounded by an intersection or difference); "
+            "bound it or give options.bounds"
+        )
+        raise SpecError(f"domain: {msg}", errors=[("domain", msg)])
+    return lo, hi, given is not None
+
+
+def preflight(job: Any, max_vertices: int = DEFAULT_MAX_VERTICES) -> Estimate:
+    """Estimate a job's size and refuse it early when it cannot or should not be meshed.
+
+    Parameters
+    ----------
+    job : MeshJob (or any object/dict with ``domain``, ``sizing`` and ``options``)
+    max_vertices : int
+        Cap of the expected vertex count.
+
+    Raises
+    ------
+    SpecError
+        Unbounded domain without ``options.bounds`` (path ``domain``); invalid nodes.
+    LimitError
+        ``h`` below 1e-4 of the diameter of the bounds, or the estimate above ``max_vertices``.
+    EmptyDomainError
+        No sample of the bounds lies inside the domain.
+    """
+    domain, sizing_spec, options = (_get(job, k) for k in ("domain", "sizing", "options"))
+    f = compile_domain(domain)
+    sizing = sizing_from_spec(sizing_spec)
+    lo, hi, given = _bounds(f, options)
+    where = "options.bounds" if given else "domain"
+    if not np.all(hi > lo):
+        msg = "nothing inside the bounds (the domain's box is empty)"
+        raise EmptyDomainError(f"{where}: {msg}", errors=[(where, msg)])
+
+    diameter = float(np.linalg.norm(hi - lo))
+    h_min = sizing.h_min
+    if h_min < MIN_H_REL * diameter:
+        msg = (
+            f"h is too fine: {h_min:.4g} is below {MIN_H_REL:g} of the domain's diameter "
+            f"{diameter:.4g}"
+        )
+        raise LimitError(f"sizing.h: {msg}", errors=[("sizing.h", msg)])
+
+    # sample the box grown by the band, so the band around a surface touching the box is whole
+    band = 0.5 * max(h_min, 0.01 * diameter)
+    slo, shi = lo - band, hi + band
+    box_volume = float(np.prod(shi - slo))
+    unit = qmc.Sobol(d=3, scramble=True, seed=0).random_base2(SAMPLES_LOG2)
+    x = slo + unit * (shi - slo)
+    u, g = f.eval(x)
+    dist = u / np.maximum(np.linalg.norm(g, axis=1), 1e-300)
+    in_box = np.all((x >= lo) & (x <= hi), axis=1)
+    inside = (u < 0) & in_box
+    if not np.any(inside):
+        msg = "nothing inside the bounds (no sample of the box has u < 0)"
+        raise EmptyDomainError(f"{where}: {msg}", errors=[(where, msg)])
+
+    h = sizing(x)
+    volume = box_volume * float(np.mean(inside))
+    area = box_volume * float(np.mean(np.abs(dist) < band)) / (2.0 * band)
+    seeded = (dist < -SEED_LAYER * h) & in_box
+    vertices = int(round(LATTICE_DENSITY * box_volume * float(np.mean(seeded / h**3))))
+    if vertices == 0:
+        log.warning("no seed point survives: the domain is thinner than about %.2f h", SEED_LAYER)
+
+    est = Estimate(
+        volume=volume, area=area, vertices=vertices, max_vertices=int(max_vertices),
+        bounds=(tuple(float(v) for v in lo), tuple(float(v) for v in hi)),
+    )  # fmt: skip
+    if vertices > max_vertices:
+        msg = (
+            f"the mesh would have about {vertices:,} vertices, above the cap of "
+            f"{int(max_vertices):,}; increase h or the cap"
+        )
+        raise LimitError(f"sizing.h: {msg}", errors=[("sizing.h", msg)])
+    return est
