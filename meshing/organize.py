@@ -121,12 +121,15 @@ def bcc_lattice(lo: FloatArray, hi: FloatArray, spacing: float) -> FloatArray:
 
 
 def initial_points(f, sizing, lo, hi, params: OrganizeParams, rng) -> FloatArray:
-    """Seed points: BCC at spacing h_min, points within 2 eps_b of the boundary or outside
-    removed, the rest kept with probability (h_min / h(p))^3 (C3).
+    """Seed points: BCC at spacing h_min shifted by a random offset within one cell, points
+    within 2 eps_b of the boundary or outside removed, the rest kept with probability
+    (h_min / h(p))^3 (C3).
     """
     h_min = sizing.h_min
     pad = sizing.h_max
-    p = bcc_lattice(np.asarray(lo) - pad, np.asarray(hi) + pad, h_min)
+    # the seed places the lattice: a random offset within one cell
+    shift = rng.random(3) * h_min
+    p = bcc_lattice(np.asarray(lo) - pad - shift, np.asarray(hi) + pad, h_min)
     chunks = []
     for part in np.array_split(p, max(1, len(p) // 200_000)):
         u, g = f.eval(part)
