@@ -1,0 +1,249 @@
+"""Benchmark: mesh the seven benchmark cases at their h and write bench/RESULTS.md.
+
+Usage::
+
+    python bench/run.py                 # all of ../shared/bench/D*.json
+    python bench/run.py D2 D4           # some cases
+    python bench/run.py --bench-dir DIR --out bench/RESULTS.md
+
+Each case runs in its own process so its peak memory (max RSS) is measured alone. The referee
+figures (sharp-edge recovery against the true edge points, two-sided surface distance, volume
+error against the exact volume, boundary Euler characteristic) are computed from the mesh and
+the reference data in the benchmark folder; the mesher never sees the reference data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_BENCH = ROOT.parent / "shared" / "bench"
+
+# Acceptance of issue 2 (before optimization): the figure, the comparison, the bound.
+CHECKS = [
+    ("inverted tets", "n_inverted_tets", "==", 0),
+    ("closed 2-manifold", "closed_manifold", "==", True),
+    ("boundary Euler = listed", "euler_ok", "==", True),
+    ("boundary vertices to u=0 (h)", "vertex_proximity_h", "<=", 0.05),
+    ("two-sided distance (h)", "two_sided_h", "<=", 0.15),
+    ("volume error (%)", "volume_error_pct_abs", "<=", 0.5),
+    ("sharp-edge recovery (%)", "recovered_pct", ">=", 90.0),
+    ("spurious sharp length (%)", "spurious_pct", "<=", 5.0),
+]
+
+
+ROW = r"\|\s*(D\d)\s*\|.*\|\s*([\d.]+)\s*\|\s*([\d.]+)\s*\|\s*(-?\d+)\s*\|\s*$"
+"""A row of the benchmark README table: case, ..., h, exact volume, boundary Euler."""
+
+
+def reference_table(bench_dir: Path) -> dict[str, dict]:
+    """Exact volume and boundary Euler characteristic per case, from the benchmark README."""
+    text = (bench_dir / "README.md").read_text()
+    ref = {}
+    for line in text.splitlines():
+        m = re.match(
+            r"\|\s*(D\d)\s*\|.*\|\s*([\d.]+)\s*\|\s*([\d.]+)\s*\|\s*(-?\d+)\s*\|\s*$", line
+        )
+        if m:
+            ref[m.group(1)] = {
+                "h": float(m.group(2)),
+                "volume": float(m.group(3)),
+                "euler": int(m.group(4)),
+            }
+    return ref
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        kb = int(Path("/proc/meminfo").read_text().split()[1])
+        mem = f", {kb / 2**20:.0f} GiB RAM"
+    except (OSError, ValueError, IndexError):
+        pass
+    return (
+        f"{cpu}, {os.cpu_count()} cores{mem}; Python {platform.python_version()}, "
+        f"{platform.system()} {platform.release()}"
+    )
+
+
+def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
+    """Mesh one case in this process and return its figures (called in a child process)."""
+    import resource
+
+    import numpy as np
+
+    from meshing import generate
+    from meshing.compile import compile_domain
+    from meshing.quality import feature_recovery, surface_check, surface_distance
+
+    job = json.loads((bench_dir / f"{case}.json").read_text())
+    t0 = time.perf_counter()
+    result = generate(job)
+    wall = time.perf_counter() - t0
+    rep = result.report
+    h = result.job.sizing.h
+    f = compile_domain(result.job.domain)
+    bverts = np.unique(result.faces)
+    u, g = f.eval(result.points[bverts])
+    vprox = float((np.abs(u) / np.linalg.norm(g, axis=1)).max() / h)
+    feats = np.load(bench_dir / "features" / f"{case}.npy").astype(np.float64)
+    fr = feature_recovery(result.points, result.faces, feats, h)
+    sd = surface_distance(result.points, result.faces, f, h)
+    sc = surface_check(result.faces, len(result.points))
+    vol_err = 100.0 * (rep["volume"] - ref["volume"]) / ref["volume"]
+    org = rep["stages"].get("organize", {})
+    return {
+        "case": case,
+        "h": h,
+        "wall_s": wall,
+        "n_vertices": rep["n_vertices"],
+        "n_tets": rep["n_tets"],
+        "dihedral_min_deg": rep["dihedral_min_deg"],
+        "dihedral_max_deg": rep["dihedral_max_deg"],
+        "n_slivers_10": rep["n_tets_min_dihedral_below_10"],
+        "n_inverted_tets": rep["n_inverted_tets"],
+        "closed_manifold": bool(sc["closed"] and sc["manifold"]),
+        "boundary_euler": sc["euler"],
+        "euler_expected": ref["euler"],
+        "euler_ok": sc["euler"] == ref["euler"],
+        "vertex_proximity_h": vprox,
+        "proximity_max_h": rep["proximity_max_h"],
+        "two_sided_h": sd["two_sided_max"],
+        "volume": rep["volume"],
+        "volume_exact": ref["volume"],
+        "volume_error_pct": vol_err,
+        "volume_error_pct_abs": abs(vol_err),
+        "recovered_pct": 100.0 * fr["recovered"],
+        "spurious_pct": 100.0 * fr["spurious_length_share"],
+        "iterations": org.get("iterations"),
+        "converged": org.get("converged"),
+        "organize_s": org.get("time_s"),
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "report": rep,
+    }
+
+
+def _passes(row: dict, key: str, op: str, bound) -> bool:
+    v = row.get(key)
+    if v is None:
+        return False
+    return {"==": v == bound, "<=": v <= bound, ">=": v >= bound}[op]
+
+
+def write_results(rows: list[dict], out: Path) -> None:
+    lines = [
+        "# Benchmark results",
+        "",
+        f"Written by `python bench/run.py` on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC.",
+        f"Machine: {machine()}.",
+        "",
+        "Self-organization only (before variational optimization). Referee: sharp-edge points",
+        "of `shared/bench/features` within 0.1 h of a sharp mesh edge (faces meeting at more",
+        "than 30 degrees), two-sided distance to the true surface, volume against the exact",
+        "volume.",
+        "",
+        "| case | h | vertices | tets | wall s | peak MB | min / max dihedral | slivers < 10 | "
+        "inverted | closed manifold | Euler (listed) | vertex prox. h | two-sided h | "
+        "volume err % | edges recovered % | spurious % | iterations |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(
+                f"| {r['case']} | | | | {r.get('wall_s', 0):.1f} | | error: "
+                f"{r['error']} | | | | | | | | | | |"
+            )
+            continue
+        lines.append(
+            f"| {r['case']} | {r['h']:g} | {r['n_vertices']} | {r['n_tets']} | "
+            f"{r['wall_s']:.1f} | {r['peak_mb']:.0f} | {r['dihedral_min_deg']:.1f} / "
+            f"{r['dihedral_max_deg']:.1f} | {r['n_slivers_10']} | {r['n_inverted_tets']} | "
+            f"{'yes' if r['closed_manifold'] else 'NO'} | {r['boundary_euler']} "
+            f"({r['euler_expected']}) | {r['vertex_proximity_h']:.4f} | "
+            f"{r['two_sided_h']:.3f} | {r['volume_error_pct']:+.3f} | "
+            f"{r['recovered_pct']:.1f} | {r['spurious_pct']:.2f} | {r['iterations']}"
+            f"{'' if r['converged'] else ' (cap)'} |"
+        )
+    lines += [
+        "",
+        "## Acceptance of the core mesher (issue 2)",
+        "",
+        "| case | " + " | ".join(c[0] for c in CHECKS) + " |",
+        "|---|" + "---|" * len(CHECKS),
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['case']} | " + " | ".join("error" for _ in CHECKS) + " |")
+            continue
+        cells = ["pass" if _passes(r, k, op, b) else "FAIL" for _, k, op, b in CHECKS]
+        lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Peak memory is the maximum resident set size of the process that meshed the "
+        "case. Detailed reports: `bench/results.json`.",
+        "",
+    ]
+    out.write_text("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cases", nargs="*", help="case names (default: every D*.json)")
+    ap.add_argument("--bench-dir", type=Path, default=DEFAULT_BENCH)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "RESULTS.md")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    ref = reference_table(args.bench_dir)
+    if args.one:
+        row = run_one(args.one, args.bench_dir, ref[args.one])
+        sys.stdout.write(json.dumps(row) + "\n")
+        return 0
+    cases = args.cases or sorted(p.stem for p in args.bench_dir.glob("D*.json"))
+    rows = []
+    for case in cases:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(
+            [sys.executable, __file__, "--one", case, "--bench-dir", str(args.bench_dir)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+        )
+        out, err = proc.communicate()
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            tail = (err.strip().splitlines() or ["unknown error"])[-1]
+            rows.append({"case": case, "error": tail, "wall_s": wall})
+            sys.stderr.write(f"{case}: failed: {tail}\n")
+            continue
+        row = json.loads(out.strip().splitlines()[-1])
+        rows.append(row)
+        sys.stderr.write(
+            f"{case}: {row['n_tets']} tets in {row['wall_s']:.1f} s, recovered "
+            f"{row['recovered_pct']:.1f} %, volume {row['volume_error_pct']:+.3f} %\n"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_results(rows, args.out)
+    (args.out.parent / "results.json").write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
