@@ -224,14 +224,14 @@ def select_active(
     """
     n, m = vals.shape
     dist = np.abs(vals - u[:, None])
-    dist[(leaf_ids < 0) | ~(dist <= delta)] = np.inf
+    dist = np.where((leaf_ids >= 0) & (dist <= delta), dist, np.inf)
     order = np.argsort(dist, axis=1, kind="stable")[:, :k]
-    rows = np.arange(n)[:, None]
-    d_sel = dist[rows, order]
-    used = np.isfinite(d_sel)
-    act_u = np.where(used, vals[rows, order], np.nan)
-    act_g = np.where(used[:, :, None], grads[rows, order], 0.0)
-    act_leaf = np.where(used, leaf_ids[rows, order], -1).astype(np.int32)
+    flat = (order + (m * np.arange(n))[:, None]).ravel()  # linear indices into the (n, m) rows
+    kk = order.shape[1]
+    used = np.isfinite(dist.ravel()[flat]).reshape(n, kk)
+    act_u = np.where(used, vals.ravel()[flat].reshape(n, kk), np.nan)
+    act_g = np.where(used[:, :, None], grads.reshape(-1, 3)[flat].reshape(n, kk, 3), 0.0)
+    act_leaf = np.where(used, leaf_ids.ravel()[flat].reshape(n, kk), -1).astype(np.int32)
     if m < k:
         pad = k - m
         act_u = np.concatenate([act_u, np.full((n, pad), np.nan)], axis=1)

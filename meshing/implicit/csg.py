@@ -72,14 +72,20 @@ class Boolean(Implicit):
         return u
 
     def _grad(self, x):
-        res = [c._grad(x) for c in self.children]
-        vals = np.stack([s * r[0] for r, s in zip(res, self.signs, strict=True)], axis=1)
-        j = self._argext(vals)
-        rows = np.arange(x.shape[0])
-        u = vals[rows, j]
-        grads = np.stack([s * r[1] for r, s in zip(res, self.signs, strict=True)], axis=1)
-        leaves = np.stack([r[2] for r in res], axis=1) + self._offsets
-        return u, grads[rows, j], leaves[rows, j].astype(np.int32)
+        # running extreme; a strict comparison keeps the first extreme child, as argmax does
+        u = g = leaf = None
+        for c, s, off in zip(self.children, self.signs, self._offsets, strict=True):
+            v, gc, lc = c._grad(x)
+            if s < 0:
+                v, gc = -v, -gc
+            if u is None:
+                u, g, leaf = v, gc, lc + off
+                continue
+            better = v > u if self.mode == "max" else v < u
+            u = np.where(better, v, u)
+            g = np.where(better[:, None], gc, g)
+            leaf = np.where(better, lc + off, leaf)
+        return u, g, leaf.astype(np.int32)
 
     def _active(self, x, delta):
         res = [c._active(x, delta) for c in self.children]

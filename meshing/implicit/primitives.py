@@ -14,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from meshing._typing import FloatArray
-from meshing.implicit.base import Implicit, select_active
+from meshing.implicit.base import K_ACTIVE, Implicit, select_active
 
 _TINY = 1e-300
 
@@ -102,6 +102,14 @@ class Primitive(Implicit):
     def _active(self, x: FloatArray, delta: float):
         vals, grads = self._pieces(x)
         n = x.shape[0]
+        if vals.shape[1] == 1:
+            au = np.full((n, K_ACTIVE), np.nan)
+            au[:, 0] = vals[:, 0]
+            ag = np.zeros((n, K_ACTIVE, 3))
+            ag[:, 0] = grads[:, 0]
+            al = np.full((n, K_ACTIVE), -1, dtype=np.int32)
+            al[:, 0] = 0
+            return vals[:, 0], grads[:, 0], np.zeros(n, dtype=np.int32), au, ag, al
         rows = np.arange(n)
         j = np.argmax(vals, axis=1)
         u, g = vals[rows, j], grads[rows, j]

@@ -488,3 +488,19 @@ def test_compile_errors_name_the_path():
     with pytest.raises(SpecError) as err:
         compile_domain({"type": "box", "center": [0, 0, 0]})
     assert err.value.errors[0][0] == "domain.size"
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_lipschitz_bound(name):
+    f = CASES[name]
+    lo, hi = np.full(3, -1.5), np.full(3, 1.5)
+    lip = f.lipschitz(lo, hi)
+    assert np.isfinite(lip) and lip >= 1.0
+    rng = np.random.default_rng(10)
+    x = rng.uniform(lo, hi, size=(20_000, 3))
+    y = np.clip(x + rng.normal(scale=0.05, size=x.shape), lo, hi)
+    _, g = f.eval(x)
+    assert np.all(np.linalg.norm(g, axis=1) <= lip * (1 + 1e-12))
+    assert np.all(np.abs(f(x) - f(y)) <= lip * np.linalg.norm(x - y, axis=1) + 1e-12)
+    if name.startswith("twist"):
+        assert lip > 1.0
