@@ -320,9 +320,9 @@ def test_ggen_minimum_norm_against_scipy():
         act_g = (n * scale[:, None])[None]
         g = generalized_gradient(act_g, np.array([[0, 1, 2]], np.int32))[0] / scale.mean()
         ref = _min_norm_reference(n)
-        if np.all(n @ ref >= 1 - 1e-6):
-            assert np.all(n @ g >= 1 - 1e-9)
-            np.testing.assert_allclose(g, ref, rtol=1e-5, atol=1e-5)
+        assert np.all(n @ ref >= 1 - 1e-6)  # every case here is feasible
+        assert np.all(n @ g >= 1 - 1e-9)
+        np.testing.assert_allclose(g, ref, rtol=1e-5, atol=1e-5)
 
 
 def test_ggen_fallback_when_infeasible():

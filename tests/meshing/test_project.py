@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from meshing.compile import compile_domain
 from meshing.implicit import Box, Ellipsoid, Implicit, Intersection, Sphere, Twist
 from meshing.implicit.project import project
 
@@ -115,3 +119,22 @@ def test_bad_arguments():
         project(f, np.zeros((2, 3)), [0.1, 0.1, 0.1])
     with pytest.raises(ValueError, match="size"):
         project(f, np.zeros((2, 3)), 0.0)
+
+
+BENCH = Path(__file__).resolve().parents[3] / "shared" / "bench"
+
+
+@pytest.mark.parametrize("case", [f"D{i}" for i in range(1, 8)])
+def test_benchmarks_from_half_a_size(case):
+    path = BENCH / f"{case}.json"
+    if not path.exists():
+        pytest.skip("benchmark files not available")
+    job = json.loads(path.read_text())
+    f = compile_domain(job["domain"])
+    size = 1.2 * job["sizing"]["h"]
+    lo, hi = f.bounds()
+    x0 = np.random.default_rng(3).uniform(lo - size, hi + size, size=(40_000, 3))
+    x0 = x0[np.abs(f(x0)) < 0.5 * size]
+    x, ok = project(f, x0, size)
+    assert len(x0) > 1000 and ok.all()
+    assert np.max(np.abs(f(x))) <= 1e-3 * size * 1.6  # |g| <= 1.6 for the D4/D5 twist
