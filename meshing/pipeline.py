@@ -8,7 +8,6 @@ when available), ``report`` (quality measures).
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -72,11 +71,11 @@ _STAGE_SPAN = {
 
 
 def _load(job: MeshJob | dict | str | Path) -> MeshJob:
-    if isinstance(job, MeshJob):
-        return job
-    if isinstance(job, Path) or (isinstance(job, str) and not job.lstrip().startswith("{")):
-        return parse_job(Path(job))
-    return parse_job(job if not isinstance(job, str) else json.loads(job))
+    """A job from a model, a dict, JSON text, or a path (``Path``, or a string that is not
+    JSON text); every error becomes a :class:`SpecError`."""
+    if isinstance(job, str) and job.lstrip()[:1] not in ("{", "["):
+        job = Path(job)
+    return parse_job(job)
 
 
 def face_tags(f, points: FloatArray, faces: IntArray) -> np.ndarray:
