@@ -201,9 +201,9 @@ def sculpt(
     reach = (dv[T] > -1.1 * maxlen[:, None]).any(axis=1)
     cand = shallow | near | reach
 
+    # Bridge flags are computed lazily, for the tets that are external in some pass.
     bridge = np.zeros(m, dtype=bool)
-    idx = np.flatnonzero(reach)
-    bridge[idx] = bridge_flags(points, T[idx], f)
+    bridge_known = ~reach  # tets out of reach of the outside are no bridges
 
     ghat = gv / gvn[:, None]
     enters = np.ones((m, 4), dtype=bool)
@@ -239,6 +239,10 @@ def sculpt(
     while True:
         stats.passes += 1
         ext = external().any(axis=1)
+        todo = np.flatnonzero(ext & ~bridge_known)
+        if len(todo):
+            bridge[todo] = bridge_flags(points, T[todo], f)
+            bridge_known[todo] = True
         rm = ext & bridge
         n_bridge = int(rm.sum())
         alive[rm] = False
