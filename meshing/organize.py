@@ -64,6 +64,12 @@ class OrganizeParams:
     """Pieces of u within kink_band * M of the extreme count as active for U (units of M)."""
     w_b: float = W_B
     """Weight of the sharpening force (C1: 5)."""
+    final_rounds: int = 6
+    """Final retriangulations that may still move exposed vertices onto the surface."""
+    final_tol: float = 2e-3
+    """Boundary vertices of the result lie within final_tol * M f of u = 0."""
+    final_drop: float = 0.5
+    """Vertices exposed deeper than this (units of M f) at the end are dropped, not projected."""
     max_iterations: int = 200
     check_every: int = 10
     check_below_fmax: float = 0.3
@@ -312,17 +318,33 @@ def organize(
                 },
             )
 
-    # Final state: a fresh triangulation of the last positions.
-    uv, gv = f.eval(P)
-    sv = size(P)
-    t0 = time.perf_counter()
-    T_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3)
-    timings["delaunay"] += time.perf_counter() - t0
-    t0 = time.perf_counter()
-    T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats)
-    timings["sculpt"] += time.perf_counter() - t0
-    isb = boundary_face_mask(T, len(P))
-    faces, _ = oriented_boundary_faces(T, isb)
+    # Final state: a fresh triangulation of the last positions. Vertices that it exposes
+    # off the surface are projected onto it (or, when deeper than FINAL_DROP M f, dropped),
+    # and the triangulation is redone, until every boundary vertex meets the final tolerance.
+    for attempt in range(params.final_rounds + 1):
+        uv, gv = f.eval(P)
+        sv = size(P)
+        t0 = time.perf_counter()
+        T_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3)
+        timings["delaunay"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats)
+        timings["sculpt"] += time.perf_counter() - t0
+        isb = boundary_face_mask(T, len(P))
+        faces, _ = oriented_boundary_faces(T, isb)
+        bverts = np.unique(faces)
+        gn = np.sqrt(np.einsum("ij,ij->i", gv[bverts], gv[bverts]))
+        off = np.abs(uv[bverts]) / np.maximum(gn, 1e-300) / sv[bverts]
+        move = bverts[off > params.final_tol]
+        if len(move) == 0 or attempt == params.final_rounds:
+            break
+        drop = move[off[off > params.final_tol] > params.final_drop]
+        move = np.setdiff1d(move, drop)
+        if len(move):
+            P[move], _ = project(f, P[move], sv[move])
+        if len(drop):
+            P = np.delete(P, drop, axis=0)
+            log.info("dropped %d vertices exposed deep under the surface", len(drop))
     criteria.append(_criteria(k + 1, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target))
 
     # Drop orphans and re-index.
@@ -344,6 +366,7 @@ def organize(
             "bridge": sstats.bridge,
             "shallow": sstats.shallow,
             "flat": sstats.flat,
+            "manifold_repair": sstats.manifold_repair,
             "passes": sstats.passes,
         },
     )

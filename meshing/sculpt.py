@@ -43,6 +43,7 @@ class SculptStats:
     bridge: int = 0
     shallow: int = 0
     flat: int = 0
+    manifold_repair: int = 0
     passes: int = 0
     removed: dict = field(default_factory=dict)
 
@@ -261,4 +262,113 @@ def sculpt(
     rm = ext & flat & near & pocket_free(isb)
     stats.flat = int(rm.sum())
     alive[rm] = False
-    return T[alive]
+    kept = repair_manifold(points, T[alive])
+    stats.manifold_repair += int(alive.sum()) - len(kept)
+    return kept
+
+
+def _tet_volumes(points: FloatArray, tets: IntArray) -> FloatArray:
+    p = points[tets]
+    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+
+
+def _components(n_nodes: int, a: IntArray, b: IntArray) -> IntArray:
+    """Connected component label of each node of the graph with edges (a, b)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes))
+    return connected_components(g, directed=False)[1]
+
+
+def nonmanifold_vertex_fans(tets: IntArray, n_points: int) -> list[list[IntArray]]:
+    """The boundary fans of vertices where the boundary surface is pinched.
+
+    Around a manifold boundary vertex the boundary faces form one fan (a disc). Two faces of a
+    vertex belong to one fan when they share a boundary edge through it.
+
+    returns : for each pinched vertex, its fans as arrays of the tets that own their faces
+    """
+    from meshing.delaunay import boundary_face_mask, oriented_boundary_faces
+
+    faces, owner = oriented_boundary_faces(tets, boundary_face_mask(tets, n_points))
+    k = len(faces)
+    if k == 0:
+        return []
+    # corner (face i, position j) is node 3 i + j; join the corners of one vertex across each
+    # boundary edge shared by exactly two faces
+    e = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2)  # edge j: j -> j+1
+    srt = np.sort(e, axis=1)
+    key = srt[:, 0] * n_points + srt[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    pair = np.flatnonzero(ks[1:] == ks[:-1])
+    a_list, b_list = [], []
+    for end in (0, 1):
+        i1, j1 = np.divmod(order[pair], 3)
+        i2, j2 = np.divmod(order[pair + 1], 3)
+        v = e[order[pair], end]
+        c1 = 3 * i1 + np.where(faces[i1, j1] == v, j1, (j1 + 1) % 3)
+        c2 = 3 * i2 + np.where(faces[i2, j2] == v, j2, (j2 + 1) % 3)
+        a_list.append(c1)
+        b_list.append(c2)
+    labels = _components(3 * k, np.concatenate(a_list), np.concatenate(b_list))
+    vert = faces.ravel()
+    uniq = np.unique(np.stack([vert, labels], axis=1), axis=0)
+    count = np.bincount(uniq[:, 0], minlength=n_points)
+    out = []
+    for v in np.flatnonzero(count > 1):
+        corners = np.flatnonzero(vert == v)
+        labs = labels[corners]
+        out.append([np.unique(owner[corners[labs == lab] // 3]) for lab in np.unique(labs)])
+    return out
+
+
+def nonmanifold_edge_fans(tets: IntArray, n_points: int) -> list[list[IntArray]]:
+    """The tet fans around boundary edges shared by more than two boundary faces.
+
+    returns : for each such edge, the list of its fans (arrays of tet indices)
+    """
+    from meshing.delaunay import boundary_face_mask, oriented_boundary_faces
+
+    faces, _ = oriented_boundary_faces(tets, boundary_face_mask(tets, n_points))
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    key, counts = np.unique(e[:, 0] * n_points + e[:, 1], return_counts=True)
+    out = []
+    for k in key[counts > 2]:
+        a, b = divmod(int(k), n_points)
+        ts = np.flatnonzero((tets == a).any(axis=1) & (tets == b).any(axis=1))
+        others = np.sort(tets[ts][(tets[ts] != a) & (tets[ts] != b)].reshape(-1, 2), axis=1)
+        # tets sharing a third vertex share a face through the edge: one fan
+        ids, inv = np.unique(others.ravel(), return_inverse=True)
+        inv = inv.reshape(-1, 2)
+        labels = _components(len(ids), inv[:, 0], inv[:, 1])[inv[:, 0]]
+        out.append([ts[labels == lab] for lab in np.unique(labels)])
+    return out
+
+
+def repair_manifold(points: FloatArray, tets: IntArray, max_rounds: int = 8) -> IntArray:
+    """Make the boundary of the kept tets a 2-manifold.
+
+    Where pieces of the solid touch along an edge only (thin wedges of the outside between
+    them), the fan of smallest volume around that edge is removed; where the boundary is
+    pinched at a vertex, the tets under its boundary fan of smallest volume are removed.
+    Repeats until no such contact is left (at most ``max_rounds`` rounds).
+
+    returns : (k, 4) int, the kept tets
+    """
+    for _ in range(max_rounds):
+        n = len(points)
+        groups = nonmanifold_edge_fans(tets, n)
+        if not groups:
+            groups = nonmanifold_vertex_fans(tets, n)
+        if not groups:
+            break
+        vol = _tet_volumes(points, tets)
+        drop = np.zeros(len(tets), dtype=bool)
+        for pieces in groups:
+            smallest = min(pieces, key=lambda t: vol[t].sum())
+            drop[smallest] = True
+        tets = tets[~drop]
+    return tets

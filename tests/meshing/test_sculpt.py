@@ -173,3 +173,25 @@ def test_lattice_in_a_ball_gives_a_closed_manifold():
     # an unorganized lattice: the sculpted body lies between the balls of radius 1 - h and 1.1
     vol = signed_volumes6(p, kept).sum() / 6
     assert 4 / 3 * np.pi * (1 - h) ** 3 < vol < 4 / 3 * np.pi * 1.1**3
+
+
+def test_repair_manifold_splits_pieces_touching_at_an_edge_or_a_vertex():
+    from meshing.quality import boundary_faces, surface_check
+    from meshing.sculpt import repair_manifold
+
+    # two tets sharing only the edge 0-1 (the second one smaller)
+    p = np.array(
+        [[0, 0, 0], [0, 0, 1], [1, 0, 0], [0, 1, 0], [-0.5, -0.5, 0.0], [-0.4, -0.6, 0.2]], float
+    )
+    t = np.concatenate([oriented(p, [0, 1, 2, 3]), oriented(p, [0, 1, 4, 5])])
+    assert not surface_check(boundary_faces(t)[0], len(p))["manifold"]
+    kept = repair_manifold(p, t)
+    np.testing.assert_array_equal(kept, t[:1])
+    # two tets sharing only vertex 0
+    q = np.array(
+        [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -0.5]], float
+    )
+    t = np.concatenate([oriented(q, [0, 1, 2, 3]), oriented(q, [0, 4, 5, 6])])
+    kept = repair_manifold(q, t)
+    np.testing.assert_array_equal(kept, t[:1])
+    assert surface_check(boundary_faces(kept)[0], len(q))["manifold"]
