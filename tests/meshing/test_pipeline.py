@@ -93,3 +93,31 @@ def test_vertex_cap_is_enforced_before_work():
     with pytest.raises(LimitError) as err:
         generate(job, max_vertices=100_000)
     assert "100000" in str(err.value).replace(",", "")
+
+
+def test_sizing_field_grades_the_mesh():
+    job = {
+        "version": 1,
+        "domain": {"type": "box", "center": [0, 0, 0], "size": [2, 1, 1], "name": "bar"},
+        "sizing": {
+            "h": 0.25,
+            "fields": [
+                {
+                    "region": {"type": "sphere", "center": [-1, 0, 0], "radius": 0.3},
+                    "h": 0.1,
+                    "grading": 0.3,
+                }
+            ],
+        },
+    }
+    result = generate(job)
+    assert result.report["n_inverted_tets"] == 0
+    p, t = result.points, result.tets
+    e = np.concatenate([t[:, [0, 1]], t[:, [2, 3]], t[:, [0, 2]], t[:, [1, 3]]])
+    mid = p[e].mean(axis=1)
+    length = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)
+    fine = length[mid[:, 0] < -0.8].mean()
+    coarse_ = length[mid[:, 0] > 0.6].mean()
+    assert fine < 0.6 * coarse_
+    uniform = generate({**job, "sizing": {"h": 0.25}})
+    assert len(result.points) > 1.3 * len(uniform.points)
