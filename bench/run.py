@@ -203,6 +203,47 @@ def write_results(rows: list[dict], out: Path) -> None:
     out.write_text("\n".join(lines))
 
 
+README_START = "<!-- bench:start -->"
+README_END = "<!-- bench:end -->"
+
+
+def summary_table(rows: list[dict]) -> str:
+    """The short table of the README."""
+    lines = [
+        "| case | tets | wall s | min / max dihedral | edges recovered % | volume err % | "
+        "two-sided h | closed manifold, Euler |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['case']} | error: {r['error']} | | | | | | |")
+            continue
+        lines.append(
+            f"| {r['case']} | {r['n_tets']} | {r['wall_s']:.0f} | {r['dihedral_min_deg']:.1f} / "
+            f"{r['dihedral_max_deg']:.1f} | {r['recovered_pct']:.1f} | "
+            f"{r['volume_error_pct']:+.2f} | {r['two_sided_h']:.3f} | "
+            f"{'yes' if r['closed_manifold'] else 'NO'}, {r['boundary_euler']} |"
+        )
+    return "\n".join(lines)
+
+
+def update_readme(rows: list[dict], readme: Path, results: Path) -> None:
+    """Replace the table between the README's bench markers."""
+    if not readme.exists():
+        return
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        return
+    head, rest = text.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    when = datetime.now(UTC).strftime("%Y-%m-%d")
+    body = (
+        f"\n{summary_table(rows)}\n\nMeasured {when} on {machine()}; details in "
+        f"`{results.relative_to(ROOT) if results.is_relative_to(ROOT) else results}`.\n"
+    )
+    readme.write_text(head + README_START + body + README_END + tail)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="*", help="case names (default: every D*.json)")
@@ -242,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_results(rows, args.out)
     (args.out.parent / "results.json").write_text(json.dumps(rows, indent=1))
+    if args.out.resolve() == (ROOT / "bench" / "RESULTS.md").resolve() and not args.cases:
+        update_readme(rows, ROOT / "README.md", args.out)
     return 0
 
 
