@@ -1,0 +1,255 @@
+"""Worker processes: RQ's forking worker with the service's liveness and resource rules.
+
+:class:`MeshWorker` changes four things of ``rq.Worker`` (``shared/RELIABILITY.md`` section 5):
+
+- the heartbeat grace is ``heartbeat_grace_s`` instead of RQ's hard-coded 60 s, so with the
+  reaper a crashed worker's job is re-run within about grace + reaper interval;
+- the work horse asks the kernel to SIGKILL it when its parent dies (``PR_SET_PDEATHSIG``), so
+  no orphaned horse goes on running after its worker was killed;
+- the horse runs under an address-space cap (``RLIMIT_AS``: the size at fork plus
+  ``memory_limit_mb``), a backstop that turns a runaway allocation into a ``MemoryError``;
+- a watchdog, run with every heartbeat (``monitoring_interval_s``), SIGKILLs a horse that
+  exceeded ``job_timeout + timeout_grace`` (SIGALRM cannot stop compiled code), whose cancel
+  request is older than ``cancel_grace_s``, or whose job ended meanwhile, and records why;
+  a horse killed for such a reason is not retried.
+
+:func:`run_workers` supervises N such processes (``meshgen worker``, ``meshgen serve``),
+restarts any that exit (a worker quits when Redis goes away) and runs the reaper.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import resource
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+from redis import Redis
+from rq import Worker
+from rq.job import Job, JobStatus
+from rq.serializers import JSONSerializer
+
+from worker import tasks
+from worker.jobs import JobQueue, lost_error
+from worker.records import Records
+from worker.settings import Settings
+
+__all__ = ["MeshWorker", "main", "reaper_loop", "run_workers"]
+
+log = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        log.debug("PR_SET_PDEATHSIG is not available")
+
+
+def _address_space() -> int:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _limit_memory(extra_mb: int) -> None:
+    if extra_mb <= 0:
+        return
+    try:
+        limit = _address_space() + extra_mb * 2**20
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    except (OSError, ValueError) as exc:  # pragma: no cover - platform without /proc
+        log.warning("could not set the memory limit: %s", exc)
+
+
+class MeshWorker(Worker):
+    """``rq.Worker`` with the service's grace, watchdog and per-job limits (module docstring)."""
+
+    def __init__(self, *args, settings: Settings | None = None, **kwargs):
+        self.settings = settings or tasks.current_settings()
+        kwargs.setdefault("serializer", JSONSerializer)
+        kwargs.setdefault("job_monitoring_interval", self.settings.monitoring_interval_s)
+        kwargs.setdefault("worker_ttl", self.settings.worker_ttl_s)
+        kwargs.setdefault("default_result_ttl", self.settings.rq_result_ttl_s)
+        super().__init__(*args, **kwargs)
+        self.records = Records(self.connection, self.settings.key_prefix, self.settings.retention_s)
+
+    def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
+        period = float(self.job_monitoring_interval)
+        if job.timeout and job.timeout > 0:
+            period = min(job.timeout - working_time, period)
+        return int(max(period, 1.0)) + self.settings.heartbeat_grace_s
+
+    def main_work_horse(self, job: Job, queue) -> None:
+        _die_with_parent()
+        _limit_memory(self.settings.memory_limit_mb)
+        super().main_work_horse(job, queue)
+
+    def maintain_heartbeats(self, job: Job, execution) -> None:
+        try:
+            self._watchdog(job)
+        except Exception:  # the heartbeat must go on
+            log.exception("watchdog of job %s", job.id)
+        super().maintain_heartbeats(job, execution)
+
+    def _watchdog(self, job: Job) -> None:
+        s = self.settings
+        if not self.horse_pid:
+            return
+        fields = self.connection.hmget(
+            self.records.key(job.id), "state", "cancel_requested", "finished_at"
+        )
+        state, cancel, finished = (v.decode() if v is not None else None for v in fields)
+        now = time.time()
+        started = job.started_at.timestamp() if job.started_at else now
+        reason = None
+        if state is None or state in ("succeeded", "failed", "canceled"):
+            if finished is None or now - float(finished) > s.cancel_grace_s:
+                reason = "its job ended or was deleted"
+        elif cancel is not None and now - float(cancel) > s.cancel_grace_s:
+            self.records.finish(
+                job.id,
+                "canceled",
+                attempt=None,
+                error={"code": "canceled", "message": "canceled on request (stopped by force)"},
+            )
+            reason = "it did not stop within the cancel grace"
+        elif now - started > s.job_timeout + s.timeout_grace:
+            self.records.finish(
+                job.id,
+                "failed",
+                attempt=None,
+                error={
+                    "code": "timeout",
+                    "message": f"the job ran longer than the {s.job_timeout} s limit",
+                },
+            )
+            reason = "it exceeded the job timeout"
+        if reason:
+            log.warning("job %s: killing work horse %s: %s", job.id, self.horse_pid, reason)
+            self.kill_horse(signal.SIGKILL)
+
+    def handle_job_failure(
+        self, job: Job, queue, started_job_registry=None, exc_string="", execution=None
+    ):
+        state = self.records.state(job.id)
+        if state is None or state in ("succeeded", "failed", "canceled"):
+            job.retries_left = 0  # nothing left to run: do not retry
+        super().handle_job_failure(
+            job,
+            queue,
+            started_job_registry=started_job_registry,
+            exc_string=exc_string,
+            execution=execution,
+        )
+        if job.get_status(refresh=False) == JobStatus.FAILED and state in ("queued", "running"):
+            detail = exc_string.strip().split(";")[0] if exc_string else ""
+            rec = self.records.get(job.id)
+            self.records.finish(
+                job.id,
+                "failed",
+                attempt=None,
+                error=lost_error(rec.attempts if rec else 1, detail),
+            )
+
+
+def connect(settings: Settings) -> Redis:
+    if not settings.redis_url:
+        raise SystemExit("meshgen worker: MESHGEN_REDIS_URL is not set")
+    return Redis.from_url(settings.redis_url, health_check_interval=30)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """One worker process on ``MESHGEN_REDIS_URL`` (``python -m worker``)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m worker")
+    ap.add_argument("--burst", action="store_true", help="quit when the queue is empty")
+    ap.add_argument("--name", default=None)
+    args = ap.parse_args(argv)
+    settings = Settings()
+    tasks.configure(settings)
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s"
+    )
+    redis = connect(settings)
+    # warm imports, so each forked horse starts with the mesher loaded
+    import meshing.io  # noqa: F401
+    import meshing.pipeline  # noqa: F401
+
+    w = MeshWorker([settings.queue], connection=redis, settings=settings, name=args.name)
+    w.work(burst=args.burst, logging_level="INFO", with_scheduler=False)
+
+
+def reaper_loop(queue: JobQueue, stop: threading.Event) -> None:
+    """Call :meth:`JobQueue.reap` every ``reaper_interval_s`` until ``stop`` is set."""
+    while not stop.wait(queue.settings.reaper_interval_s):
+        try:
+            queue.reap()
+        except Exception as exc:  # Redis away: try again next period
+            log.warning("reaper: %s", exc)
+
+
+def start_reaper(queue: JobQueue) -> tuple[threading.Thread, threading.Event]:
+    stop = threading.Event()
+    thread = threading.Thread(target=reaper_loop, args=(queue, stop), name="reaper", daemon=True)
+    thread.start()
+    return thread, stop
+
+
+def worker_command() -> list[str]:
+    return [sys.executable, "-m", "worker"]
+
+
+def run_workers(
+    settings: Settings,
+    n: int,
+    *,
+    stop: threading.Event,
+    reaper: bool = True,
+    on_start: Callable[[list[subprocess.Popen]], None] | None = None,
+) -> None:
+    """Run ``n`` worker processes until ``stop`` is set, restarting any that exit; then stop
+    them (SIGTERM: a warm shutdown that finishes the current job, SIGKILL after 10 s)."""
+    env = {**os.environ, **settings.environ(), "OPENBLAS_NUM_THREADS": "1"}
+    procs: list[subprocess.Popen] = []
+    backoff = [0.0] * n
+    for _ in range(n):
+        procs.append(subprocess.Popen(worker_command(), env=env))
+    if on_start is not None:
+        on_start(procs)
+    reaper_stop = None
+    if reaper:
+        _, reaper_stop = start_reaper(JobQueue(settings, connect(settings)))
+    try:
+        while not stop.wait(0.5):
+            for i, p in enumerate(procs):
+                if p.poll() is not None and time.monotonic() >= backoff[i]:
+                    log.warning("worker %d exited with %s; restarting", p.pid, p.returncode)
+                    procs[i] = subprocess.Popen(worker_command(), env=env)
+                    backoff[i] = time.monotonic() + 2.0
+    finally:
+        if reaper_stop is not None:
+            reaper_stop.set()
+        stop_processes(procs)
+
+
+def stop_processes(procs: list[subprocess.Popen], timeout: float = 10.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.wait(max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
