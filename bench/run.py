@@ -104,7 +104,7 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
     u, g = f.eval(result.points[bverts])
     vprox = float((np.abs(u) / np.linalg.norm(g, axis=1)).max() / h)
     feats = np.load(bench_dir / "features" / f"{case}.npy").astype(np.float64)
-    fr = feature_recovery(result.points, result.faces, feats, h)
+    fr = feature_recovery(result.points, result.faces, feats, h, implicit=f)
     sd = surface_distance(result.points, result.faces, f, h)
     sc = surface_check(result.faces, len(result.points))
     vol_err = 100.0 * (rep["volume"] - ref["volume"]) / ref["volume"]
@@ -132,6 +132,7 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
         "volume_error_pct_abs": abs(vol_err),
         "recovered_pct": 100.0 * fr["recovered"],
         "spurious_pct": 100.0 * fr["spurious_length_share"],
+        "excused_pct": 100.0 * fr["excused_length"] / max(fr["sharp_length"], 1e-300),
         "iterations": org.get("iterations"),
         "converged": org.get("converged"),
         "organize_s": org.get("time_s"),
@@ -157,11 +158,13 @@ def write_results(rows: list[dict], out: Path) -> None:
         "Self-organization only (before variational optimization). Referee: sharp-edge points",
         "of `shared/bench/features` within 0.1 h of a sharp mesh edge (faces meeting at more",
         "than 30 degrees), two-sided distance to the true surface, volume against the exact",
-        "volume.",
+        "volume. Sharp mesh edges far from the true edges are spurious unless the true surface",
+        "itself turns by 15 degrees or more across them (a hole a couple of h wide); those are",
+        "listed as excused.",
         "",
         "| case | h | vertices | tets | wall s | peak MB | min / max dihedral | slivers < 10 | "
         "inverted | closed manifold | Euler (listed) | vertex prox. h | two-sided h | "
-        "volume err % | edges recovered % | spurious % | iterations |",
+        "volume err % | edges recovered % | spurious % (excused) | iterations |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -178,7 +181,8 @@ def write_results(rows: list[dict], out: Path) -> None:
             f"{'yes' if r['closed_manifold'] else 'NO'} | {r['boundary_euler']} "
             f"({r['euler_expected']}) | {r['vertex_proximity_h']:.4f} | "
             f"{r['two_sided_h']:.3f} | {r['volume_error_pct']:+.3f} | "
-            f"{r['recovered_pct']:.1f} | {r['spurious_pct']:.2f} | {r['iterations']}"
+            f"{r['recovered_pct']:.1f} | {r['spurious_pct']:.2f} ({r.get('excused_pct', 0):.1f}) | "
+            f"{r['iterations']}"
             f"{'' if r['converged'] else ' (cap)'} |"
         )
     lines += [

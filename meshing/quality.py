@@ -401,9 +401,16 @@ def sharp_edges(points: npt.ArrayLike, faces: npt.ArrayLike, angle: float = 30.0
     faces : (k, 3) int, consistently oriented
     returns : (e, 2) int, each row ``(lo, hi)`` with ``lo < hi``, rows sorted
     """
+    return _sharp_edge_faces(points, faces, angle)[0]
+
+
+def _sharp_edge_faces(
+    points: npt.ArrayLike, faces: npt.ArrayLike, angle: float
+) -> tuple[IntArray, IntArray]:
+    """The sharp edges ``(e, 2)`` and the two faces ``(e, 2)`` that meet at each."""
     points, faces = as_points(points), as_cells(faces, 3, "faces")
     if len(faces) == 0:
-        return np.zeros((0, 2), dtype=np.int64)
+        return np.zeros((0, 2), dtype=np.int64), np.zeros((0, 2), dtype=np.int64)
     n = face_normals(points, faces)
     t = _edge_table(faces)
     sel = t["counts"] == 2
@@ -411,7 +418,24 @@ def sharp_edges(points: npt.ArrayLike, faces: npt.ArrayLike, angle: float = 30.0
     h1 = t["order"][t["starts"][sel] + 1]
     n0, n1 = n[h0 // 3], n[h1 // 3]
     ang = np.degrees(np.arctan2(_norm(np.cross(n0, n1)), _dot(n0, n1)))
-    return t["key"][h0[ang > angle]]
+    keep = ang > angle
+    return t["key"][h0[keep]], np.stack([h0[keep] // 3, h1[keep] // 3], axis=1)
+
+
+def _true_turn(f: ImplicitLike, points: FloatArray, faces: IntArray, pairs: IntArray, h: float):
+    """Angle (degrees) between the true surface normals under the two faces of each edge.
+
+    Each face's centroid is taken onto ``u = 0`` by Newton steps and the unit gradients there
+    are compared.
+
+    pairs : (e, 2) face indices; returns : (e,) float
+    """
+    c = points[faces[pairs.ravel()]].mean(axis=1)
+    x, _ = _newton_to_surface(f, c, h)
+    _, g = f.eval(x)
+    g = g / np.maximum(_norm(g), 1e-300)[:, None]
+    g0, g1 = g[0::2], g[1::2]
+    return np.degrees(np.arctan2(_norm(np.cross(g0, g1)), _dot(g0, g1)))
 
 
 def point_segment_distance(x: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
@@ -482,6 +506,8 @@ def feature_recovery(
     tol: float = 0.1,
     angle: float = 30.0,
     spurious_tol: float = 0.5,
+    implicit: ImplicitLike | None = None,
+    excuse_turn: float = 15.0,
 ) -> dict[str, Any]:
     """How well the sharp mesh edges reproduce the true sharp edges (the benchmark referee).
 
@@ -494,21 +520,24 @@ def feature_recovery(
     ``spurious_length_share`` is the share of the total sharp-edge length lying farther than
     ``spurious_tol * h`` (default 0.5 h) from every feature point, measured on sub-segments of
     length <= 0.05 h by their midpoints. It flags sharp mesh edges where the true surface is
-    smooth (the benchmark accepts a few where the true surface turns sharply within a couple of
-    h; this function does not judge that).
+    smooth. The benchmark excuses sharp mesh edges where the true surface itself turns by
+    ``excuse_turn`` (15) degrees or more across them (a hole a couple of h wide): with
+    ``implicit`` given, the true normals under the edge's two faces (centroids taken onto
+    ``u = 0``) are compared and such edges count as ``excused_length``, not as spurious.
 
     points : (n, 3) float
     faces : (k, 3) int, outward boundary triangles
     feature_points : (p, 3) float
     h : target edge length the tolerances are relative to
+    implicit : the true domain (``eval``), optional
     returns : dict ``recovered, spurious_length_share, n_sharp_edges, sharp_length,
-    spurious_length, n_feature_points, n_recovered``
+    spurious_length, excused_length, n_feature_points, n_recovered``
     """
     points, faces = as_points(points), as_cells(faces, 3, "faces")
     fp = as_points(feature_points, "feature_points")
     if not h > 0:
         raise ValueError(f"`h` must be positive, got {h}")
-    edges = sharp_edges(points, faces, angle)
+    edges, pairs = _sharp_edge_faces(points, faces, angle)
     p0, p1 = points[edges[:, 0]], points[edges[:, 1]]
     lengths = _norm(p1 - p0)
     total = float(lengths.sum())
@@ -518,6 +547,7 @@ def feature_recovery(
         n_sharp_edges=len(edges),
         sharp_length=total,
         spurious_length=0.0,
+        excused_length=0.0,
         n_feature_points=len(fp),
         n_recovered=0,
     )
@@ -553,6 +583,12 @@ def feature_recovery(
         far = dist > spurious_tol * h
     else:
         far = np.ones(len(mid), dtype=bool)
+    if implicit is not None and far.any():
+        cand = np.unique(seg[far])
+        turned = np.zeros(len(edges), dtype=bool)
+        turned[cand] = _true_turn(implicit, points, faces, pairs[cand], h) >= excuse_turn
+        out["excused_length"] = float(sub_len[far & turned[seg]].sum())
+        far &= ~turned[seg]
     spurious = float(sub_len[far].sum())
     out["spurious_length"] = spurious
     out["spurious_length_share"] = spurious / total if total > 0 else 0.0

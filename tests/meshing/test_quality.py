@@ -323,6 +323,50 @@ def test_feature_recovery_cube():
     np.testing.assert_allclose(r["spurious_length_share"], 8 * (1 - h) / 12, atol=0.01, rtol=0)
 
 
+def test_feature_recovery_excuses_edges_where_the_true_surface_turns():
+    """A thin hole's facets meet at sharp mesh edges; the true cylinder turns 36 degrees under
+    them, so with the implicit function they are excused, not spurious; a flat strip with a
+    fake crease is not excused."""
+    from meshing.implicit.primitives import Box, Cylinder
+
+    r, k, hgt = 0.12, 10, 0.3
+    a = np.linspace(0.0, 2 * np.pi, k, endpoint=False)
+    ring = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+    z = np.array([-hgt / 2, 0.0, hgt / 2])
+    p = np.array([[x, y, zz] for zz in z for x, y in ring] + [[0, 0, -hgt / 2], [0, 0, hgt / 2]])
+    faces = []
+    for lvl in range(2):
+        for i in range(k):
+            j = (i + 1) % k
+            a0, a1, b0, b1 = lvl * k + i, lvl * k + j, (lvl + 1) * k + i, (lvl + 1) * k + j
+            faces += [[a0, a1, b1], [a0, b1, b0]]
+    bot, top = 3 * k, 3 * k + 1
+    for i in range(k):
+        j = (i + 1) % k
+        faces += [[bot, j, i], [top, 2 * k + i, 2 * k + j]]
+    faces = np.array(faces)
+    cyl = Cylinder([0, 0, 0], [0, 0, 1], r, hgt)
+    t = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    rims = np.concatenate(
+        [np.stack([r * np.cos(t), r * np.sin(t), np.full_like(t, zz)], axis=1) for zz in z[[0, 2]]]
+    )
+    h = 0.07
+    plain = q.feature_recovery(p, faces, rims, h)
+    assert plain["spurious_length_share"] > 0.2  # the 10 vertical edges, 0.3 long each
+    judged = q.feature_recovery(p, faces, rims, h, implicit=cyl)
+    assert judged["spurious_length_share"] < 0.01
+    np.testing.assert_allclose(judged["excused_length"], plain["spurious_length"], rtol=1e-9)
+    # a fold in a flat face of a box: the true surface does not turn, nothing is excused
+    box = Box([0, 0, 0], [2, 2, 2])
+    q_pts = np.array(
+        [[-0.5, -0.5, 1.0], [0.5, -0.5, 1.0], [0.5, 0.5, 1.0], [-0.5, 0.5, 1.0], [0.0, 0.0, 1.3]]
+    )
+    fold = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    res = q.feature_recovery(q_pts, fold, np.zeros((0, 3)), h, implicit=box)
+    assert res["n_sharp_edges"] == 4 and res["excused_length"] == 0.0
+    assert res["spurious_length_share"] == pytest.approx(1.0)
+
+
 def test_feature_recovery_tolerance_is_exact():
     """A point 0.099 h from the middle of an edge counts, one at 0.101 h does not."""
     p, t = cube_delaunay(3)
