@@ -209,6 +209,18 @@ def worker_command() -> list[str]:
     return [sys.executable, "-m", "worker"]
 
 
+def _term_with_parent() -> None:  # in the child, between fork and exec
+    try:
+        ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+
+
+def _spawn(env: dict[str, str]) -> subprocess.Popen:
+    """A worker process that gets SIGTERM if its supervisor dies (no orphaned workers)."""
+    return subprocess.Popen(worker_command(), env=env, preexec_fn=_term_with_parent)
+
+
 def run_workers(
     settings: Settings,
     n: int,
@@ -218,12 +230,13 @@ def run_workers(
     on_start: Callable[[list[subprocess.Popen]], None] | None = None,
 ) -> None:
     """Run ``n`` worker processes until ``stop`` is set, restarting any that exit; then stop
-    them (SIGTERM: a warm shutdown that finishes the current job, SIGKILL after 10 s)."""
+    them (SIGTERM: a warm shutdown that lets the current job finish for up to 5 s, then
+    SIGKILL; a job cut short is re-run by the reaper later)."""
     env = {**os.environ, **settings.environ(), "OPENBLAS_NUM_THREADS": "1"}
     procs: list[subprocess.Popen] = []
     backoff = [0.0] * n
     for _ in range(n):
-        procs.append(subprocess.Popen(worker_command(), env=env))
+        procs.append(_spawn(env))
     if on_start is not None:
         on_start(procs)
     reaper_stop = None
@@ -234,7 +247,7 @@ def run_workers(
             for i, p in enumerate(procs):
                 if p.poll() is not None and time.monotonic() >= backoff[i]:
                     log.warning("worker %d exited with %s; restarting", p.pid, p.returncode)
-                    procs[i] = subprocess.Popen(worker_command(), env=env)
+                    procs[i] = _spawn(env)
                     backoff[i] = time.monotonic() + 2.0
     finally:
         if reaper_stop is not None:
@@ -242,7 +255,7 @@ def run_workers(
         stop_processes(procs)
 
 
-def stop_processes(procs: list[subprocess.Popen], timeout: float = 10.0) -> None:
+def stop_processes(procs: list[subprocess.Popen], timeout: float = 5.0) -> None:
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)

@@ -276,7 +276,13 @@ def run_job(job_id: str, *, redis: Redis | None = None) -> dict[str, Any]:
             max_vertices=settings.max_vertices,
             cancel=att.should_stop,
         )
-        att.latest = {**att.latest, "stage": "export", "fraction": 0.95}
+        att.latest = {
+            **att.latest,
+            "stage": "export",
+            "fraction": 0.95,
+            "vertices": int(len(result.points)),
+            "tets": int(len(result.tets)),
+        }
         att.write(att.latest, force=True)
         if att.should_stop():
             raise MeshingError("the job was canceled", code="canceled")
