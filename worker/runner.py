@@ -161,6 +161,28 @@ class MeshWorker(Worker):
             )
 
 
+WARM_UP_JOB = {
+    "version": 1,
+    "domain": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0},
+    "sizing": {"h": 0.5},
+    "options": {"max_iterations": 2},
+}
+
+
+def warm_up() -> None:
+    """Mesh a tiny job once, so every forked horse starts with the mesher's modules, shared
+    libraries and compiled kernels loaded (before its memory cap, and without the delay)."""
+    t0 = time.monotonic()
+    try:
+        from meshing import generate
+        from meshing.io import FORMATS  # noqa: F401
+
+        generate(WARM_UP_JOB)
+    except Exception:  # a broken mesher must not keep the worker from serving
+        log.exception("worker warm-up failed")
+    log.info("worker warm-up took %.1f s", time.monotonic() - t0)
+
+
 def connect(settings: Settings) -> Redis:
     if not settings.redis_url:
         raise SystemExit("meshgen worker: MESHGEN_REDIS_URL is not set")
@@ -181,9 +203,7 @@ def main(argv: list[str] | None = None) -> None:
         level=logging.INFO, format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s"
     )
     redis = connect(settings)
-    # warm imports, so each forked horse starts with the mesher loaded
-    import meshing.io  # noqa: F401
-    import meshing.pipeline  # noqa: F401
+    warm_up()
 
     w = MeshWorker([settings.queue], connection=redis, settings=settings, name=args.name)
     w.work(burst=args.burst, logging_level="INFO", with_scheduler=False)

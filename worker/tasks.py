@@ -306,12 +306,29 @@ def run_job(job_id: str, *, redis: Redis | None = None) -> dict[str, Any]:
         log.exception("job %s: out of memory", job_id)
         msg = f"the job needs more memory than the {settings.memory_limit_mb} MiB limit per job"
         return end("failed", _error("memory_limit", msg))
-    except Exception:
+    except Exception as exc:
+        if _out_of_memory(exc):  # native code (qhull, BLAS) reports a failed allocation
+            log.exception("job %s: out of memory", job_id)
+            msg = f"the job needs more memory than the {settings.memory_limit_mb} MiB limit per job"
+            return end("failed", _error("memory_limit", msg))
         log.exception("job %s: internal error", job_id)
         return end("failed", _error("internal_error", "internal error (see the worker log)"))
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _out_of_memory(exc: BaseException) -> bool:
+    """A failed allocation under another name (an error whose message says so, or a cause
+    that is a MemoryError)."""
+    seen = 0
+    while exc is not None and seen < 5:
+        text = str(exc).lower()
+        if isinstance(exc, MemoryError) or "insufficient memory" in text or "out of memory" in text:
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
 
 
 def _timeout(settings: Settings) -> dict:

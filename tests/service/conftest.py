@@ -16,6 +16,8 @@ import pytest
 from tests.svc_helpers import ROOT, stop
 from worker.embedded import free_port
 
+WEBHOOK_SECRET = "test-webhook-secret"
+
 
 @dataclass
 class Stack:
@@ -97,6 +99,8 @@ def stack(redis_url, tmp_path_factory):
         MESHGEN_MAX_BODY_BYTES="65536",
         MESHGEN_RQ_RESULT_TTL_S="1",
         MESHGEN_MAX_VERTICES="200000",
+        MESHGEN_WEBHOOK_HOSTS="127.0.0.1",
+        MESHGEN_WEBHOOK_SECRET=WEBHOOK_SECRET,
     )
     port = free_port()
     proc = start_serve(env, port)

@@ -279,3 +279,43 @@ def test_upload_is_size_capped(stack):
         assert r.status_code == 201 and r.json()["id"].startswith("up_")
         r = c.post("/v1/uploads", files={"file": ("part.exe", b"MZ")})
         assert r.status_code == 422
+
+
+def test_signed_webhook_to_allowed_host_only(stack):
+    import http.server
+    import threading
+
+    from tests.service.conftest import WEBHOOK_SECRET
+    from worker.embedded import free_port
+    from worker.tasks import signature
+
+    got = []
+
+    class Hook(http.server.BaseHTTPRequestHandler):
+        def do_POST(self):  # noqa: N802 - the stdlib's name
+            body = self.rfile.read(int(self.headers["content-length"]))
+            got.append((dict(self.headers), body))
+            self.send_response(204)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    port = free_port()
+    server = http.server.HTTPServer(("127.0.0.1", port), Hook)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with stack.client() as c:
+            r = c.post("/v1/jobs", json=job(), params={"webhook": "http://example.com/x"})
+            assert r.status_code == 422 and r.json()["errors"][0]["path"] == "query.webhook"
+            j = submit(c, job(), params={"webhook": f"http://127.0.0.1:{port}/hook"}).json()
+            wait_for(lambda: got, 60, 0.1, "the webhook")
+        headers, body = got[0]
+        headers = {k.lower(): v for k, v in headers.items()}
+        assert json.loads(body)["data"] == {"id": j["id"], "state": "succeeded", "error": None}
+        expected = signature(
+            WEBHOOK_SECRET, headers["webhook-id"], headers["webhook-timestamp"], body
+        )
+        assert headers["webhook-signature"] == expected
+    finally:
+        server.shutdown()

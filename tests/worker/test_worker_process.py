@@ -153,3 +153,25 @@ def test_chaos_20_jobs_3_worker_kills(queue, settings):
     finally:
         stop_event.set()
         sup.join(30)
+
+
+def test_memory_cap_fails_cleanly_without_retry(queue, settings):
+    """R10 (RLIMIT_AS backstop): a job that needs more than the per-job cap fails with
+    memory_limit (or, when native code aborts, worker_lost after its retries), the worker
+    survives, and the next job runs."""
+    settings = settings.model_copy(update={"memory_limit_mb": 40, "retries": 1})
+    queue = JobQueue(settings, queue.redis)
+    workers = start_workers(settings, 1)
+    try:
+        big = copy.deepcopy(LONG)
+        big["sizing"]["h"] = 0.025  # about 5 10^5 vertices: far over 40 MiB
+        rec, _ = queue.submit("acme", big)
+        t0 = time.monotonic()
+        wait_for(lambda: state(queue, rec.id).done, 60, 0.2, "the memory failure")
+        assert time.monotonic() - t0 < 10
+        got = state(queue, rec.id)
+        assert got.state == "failed", got
+        assert got.error["code"] in ("memory_limit", "worker_lost"), got.error
+        assert workers[0].poll() is None
+    finally:
+        stop(workers)
