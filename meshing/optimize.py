@@ -34,6 +34,11 @@ S-space Hessians ``(m, 9, 9)``, vertex-space element gradients ``(m, 4, 3)`` and
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from meshing._typing import FloatArray
@@ -266,6 +271,29 @@ def _modes(A: FloatArray, B: FloatArray, q: FloatArray) -> FloatArray:
     return W
 
 
+_FLIP_I, _FLIP_J = np.array([1, 0, 0]), np.array([2, 2, 1])
+"""The pairs ``(i, j)`` of :data:`_PAIRS` as index arrays."""
+
+
+def _vertex_modes(P: FloatArray, U: FloatArray, q: FloatArray) -> FloatArray:
+    """The nine modes of :func:`_eigensystem` in vertex space, as rows (the fast path of
+    :func:`element_derivatives`; same modes as :func:`_modes` with ``A = P``, ``B = U``).
+
+    P : (m, 4, 3) ``B V`` (vertex a, column b); U : (m, 3, 3); q : (m, 3, 3)
+    returns : (m, 9, 4, 3), mode order scaling 0-2, flip 3-5, twist 6-8
+    """
+    m = P.shape[0]
+    O = np.einsum("mxa,myb->mabxy", P, U).reshape(m, 3, 3, 12)
+    out = np.empty((m, 9, 12))
+    diag = O[:, [0, 1, 2], [0, 1, 2]]  # (m, 3, 12)
+    out[:, 0:3] = np.einsum("mcd,mcx->mdx", q, diag)
+    oij, oji = O[:, _FLIP_I, _FLIP_J], O[:, _FLIP_J, _FLIP_I]
+    r2 = np.sqrt(0.5)
+    out[:, 3:6] = r2 * (oij + oji)
+    out[:, 6:9] = r2 * (oij - oji)
+    return out.reshape(m, 9, 4, 3)
+
+
 def phi_hessian_psd(S: FloatArray, eps: float = 0.0, theta: float = THETA) -> FloatArray:
     """The S-space Hessian of phi with its negative eigenvalues clamped at 0, analytically.
 
@@ -304,16 +332,30 @@ def element_jacobians(X: FloatArray, s: FloatArray) -> FloatArray:
 
     returns : (m, 3, 3)
     """
+    # einsum, not tensordot: a threaded BLAS GEMM wastes a core on a loaded machine
     return np.einsum("mai,aj->mij", X, _BREF) / s[:, None, None]
 
 
-def element_energy(X: FloatArray, s: FloatArray, eps: float = 0.0, theta: float = THETA):
-    """Element energies ``E_k = w_k phi(S_k)`` with ``w_k = UNIT_VOLUME s_k^3``.
+def element_energy(
+    X: FloatArray, s: FloatArray, eps: float = 0.0, theta: float = THETA, power: float = 1.0
+):
+    """Element energies ``E_k = w_k phi(S_k)^power`` with ``w_k = UNIT_VOLUME s_k^3``.
+
+    ``power = 1`` is the functional of the paper; ``power > 1`` weights the worst elements
+    more (the sharpening phase of :func:`optimize_mesh`).
 
     X : (m, 4, 3); s : (m,)
     returns : (m,) float (``+inf`` for a tet with ``chi <= 0``)
     """
-    return UNIT_VOLUME * s**3 * phi_value(element_jacobians(X, s), eps, theta)
+    phi = phi_value(element_jacobians(X, s), eps, theta)
+    return UNIT_VOLUME * s**3 * (phi if power == 1.0 else phi**power)
+
+
+def _reduce_hessians(H: FloatArray, bases: FloatArray) -> FloatArray:
+    """``L_b^T H L_b`` with ``L_b = diag(L_0, .., L_3)``: H (m, 12, 12), bases (m, 4, 3, 3)."""
+    m = H.shape[0]
+    H = np.einsum("makc,makbl->macbl", bases, H.reshape(m, 4, 3, 4, 3))
+    return np.einsum("macbl,mbld->macbd", H, bases).reshape(m, 12, 12)
 
 
 def element_derivatives(
@@ -323,6 +365,7 @@ def element_derivatives(
     theta: float = THETA,
     hessian: str = "psd",
     bases: FloatArray | None = None,
+    power: float = 1.0,
 ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
     """Element energies, vertex gradients and vertex Hessians (chain rule through ``S = X^T B``).
 
@@ -330,6 +373,9 @@ def element_derivatives(
     ``J = _JREF / s``. For ``hessian="psd"`` the modes of the analytic eigensystem are mapped to
     vertex space directly (``u_a v_b^T`` becomes ``(B v_b) (x) u_a``) and, with ``bases``, reduced
     to the vertices' sliding bases, so neither the 9 x 9 nor the 12 x 12 matrix is formed first.
+
+    With ``power = p != 1`` the energy is ``w phi^p``: the gradient is ``p phi^(p-1) G`` and the
+    Hessian ``p phi^(p-1) H + p (p-1) phi^(p-2) G G^T / w``, PSD whenever H is (p >= 1).
 
     X : (m, 4, 3); s : (m,)
     hessian : ``"psd"`` (projected analytically), ``"eigh"`` (projected by ``eigh``), ``"exact"``
@@ -342,27 +388,1095 @@ def element_derivatives(
     S = element_jacobians(X, s)
     phi, dphi = phi_gradient(S, eps, theta)
     w = UNIT_VOLUME * s**3
-    E = w * phi
     G = (w / s)[:, None, None] * np.einsum("aj,mij->mai", _BREF, dphi)
+    if power == 1.0:
+        E, scale = w * phi, None
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):
+            E = w * phi**power
+            scale = power * phi ** (power - 1.0)
     if hessian == "none":
-        return E, G, None
-    if hessian == "psd":
+        H = None
+    elif hessian == "psd":
         U, V, q, lam = _eigensystem(S, eps, theta)
         P = np.einsum("aj,mjc->mac", _BREF, V) / s[:, None, None]
-        W = _modes(P, U, q)  # (m, 12, 9), index 3 a + i
+        W = _vertex_modes(P, U, q)  # (m, 9, 4, 3): mode, vertex a, coordinate i
         if bases is not None:
-            W = np.einsum("makc,makd->macd", bases, W.reshape(m, 4, 3, 9)).reshape(m, 12, 9)
-        return E, G, (W * (w[:, None] * np.maximum(lam, 0.0))[:, None, :]) @ W.transpose(0, 2, 1)
-    if hessian == "eigh":
-        h9 = psd_project_eigh(phi_hessian(S, eps, theta))
-    elif hessian == "exact":
-        h9 = phi_hessian(S, eps, theta)
+            red = np.flatnonzero(~(bases == np.eye(3)).all(axis=(1, 2, 3)))
+            W[red] = np.einsum("mdai,maic->mdac", W[red], bases[red])
+        W = W.reshape(m, 9, 12) * np.sqrt(w[:, None] * np.maximum(lam, 0.0))[:, :, None]
+        H = W.transpose(0, 2, 1) @ W
     else:
-        raise ValueError(f"`hessian` must be psd, eigh, exact or none, got {hessian!r}")
-    H = np.matmul(_JREF.T, np.matmul(h9, _JREF)) * (w / (s * s))[:, None, None]
-    if bases is not None:
-        Lb = np.zeros((m, 12, 12))
-        for a in range(4):
-            Lb[:, 3 * a : 3 * a + 3, 3 * a : 3 * a + 3] = bases[:, a]
-        H = np.matmul(Lb.transpose(0, 2, 1), np.matmul(H, Lb))
+        if hessian == "eigh":
+            h9 = psd_project_eigh(phi_hessian(S, eps, theta))
+        elif hessian == "exact":
+            h9 = phi_hessian(S, eps, theta)
+        else:
+            raise ValueError(f"`hessian` must be psd, eigh, exact or none, got {hessian!r}")
+        H = np.matmul(_JREF.T, np.matmul(h9, _JREF)) * (w / (s * s))[:, None, None]
+        if bases is not None:
+            H = _reduce_hessians(H, bases)
+    if scale is not None:
+        if H is not None and np.all(np.isfinite(phi)):
+            g = G if bases is None else np.einsum("makc,mak->mac", bases, G)
+            g = g.reshape(m, 12)
+            c2 = (power - 1.0) * scale / (phi * w)
+            H = scale[:, None, None] * H + c2[:, None, None] * (g[:, :, None] * g[:, None, :])
+        G = scale[:, None, None] * G
     return E, G, H
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. boundary vertices: classification (D22), projection onto their pieces (V of (14))
+
+INTERIOR, FACE, EDGE, FIXED = 0, 1, 2, 3
+"""Vertex kinds: free interior vertex, sliding on a smooth face, sliding along a sharp edge,
+fixed (a corner, a Dirichlet vertex or a vertex that could not be placed)."""
+
+KIND_NAMES = ("interior", "face", "edge", "fixed")
+_NCOL = np.array([3, 2, 1, 0])
+"""Columns of the reduced basis per kind."""
+
+CLASSIFY_REL = 1e-3
+"""Active-set tolerance of the classification, times ``M f`` (D22)."""
+
+CREASE_REL = 0.1
+"""A vertex on a sharp edge of the boundary mesh is put on the true edge (or corner) when the
+second (third) piece is within this many ``M f`` of its surface. The self-organization leaves
+about half of the crease vertices farther than ``CLASSIFY_REL`` from the edge (up to 0.05 M f
+on the benchmark cases); classified as face vertices they would slide off the crease."""
+
+SHARP_ANGLE = 30.0
+"""Normal jump (degrees) across a boundary-mesh edge that makes it sharp (as the referee)."""
+
+NEAR_CREASE_REL = 0.02
+"""A boundary vertex NOT on a sharp mesh edge is still put on the true edge when the second
+piece is within this many ``M f`` (about 0.03 M f from the edge at a 45 degree crease). Near
+the tips of D4 the ridges fade and the self-organization leaves ridge vertices 0.005 M f off
+them without a 30 degree mesh crease; held as face vertices they slid off the ridge and the
+referee's sharp-edge recovery dropped. On the benchmark cases no vertex away from a crease
+has its second piece closer than 0.05 M f."""
+
+CORNER_REL = 0.5
+"""The boundary vertex nearest to a true corner (three pieces with independent normals) is put
+on it when it lies on a sharp mesh edge within this many ``M f`` of the corner; otherwise
+the edge vertex next to the corner slides away and the corner is cut off."""
+
+_SEARCH_REL = 0.5
+"""delta (times ``M``) of the active sets used to find a vertex's own pieces again."""
+
+_MATCH_COS = 0.5
+"""A piece at a new point is the vertex's piece if it has the same leaf and normals within 60°."""
+
+_PARALLEL_COS = np.cos(np.radians(10.0))
+"""Pieces whose normals are within 10° count as one surface (tangent contact, not a crease)."""
+
+
+def _unit(v: FloatArray) -> FloatArray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _tangent_plane(n: FloatArray) -> FloatArray:
+    """Orthonormal tangent vectors ``l1, l2`` of unit normals ``n : (p, 3)``: returns (p, 3, 2)."""
+    a = np.eye(3)[np.argmin(np.abs(n), axis=1)]
+    l1 = _unit(a - np.einsum("pi,pi->p", a, n)[:, None] * n)
+    l2 = np.cross(n, l1)
+    return np.stack([l1, l2], axis=2)
+
+
+def _sharp_vertices(points: FloatArray, faces: FloatArray, n: int) -> np.ndarray:
+    """(n,) bool: vertices on an edge of the boundary mesh whose faces meet at > SHARP_ANGLE."""
+    from meshing.quality import sharp_edges
+
+    out = np.zeros(n, dtype=bool)
+    if len(faces):
+        out[sharp_edges(points, faces, SHARP_ANGLE).ravel()] = True
+    return out
+
+
+def _distinct_pieces(ev, tol: FloatArray) -> tuple[np.ndarray, FloatArray, np.ndarray, FloatArray]:
+    """Pieces within ``tol`` of the extreme value, dropping near-duplicates of a normal.
+
+    returns : count (p,) int, normals (p, 3, 3) (rows, unit, closest first), leaves (p, 3) int32,
+    gaps (p, 3) ``|u_piece - u|`` (inf where unused)
+    """
+    p = ev.u.shape[0]
+    nrm = _unit(ev.act_g)
+    gap_all = np.abs(ev.act_u - ev.u[:, None])
+    close = (ev.act_leaf >= 0) & (gap_all <= tol[:, None])
+    count = np.zeros(p, dtype=np.int64)
+    out_n = np.zeros((p, 3, 3))
+    out_l = np.full((p, 3), -1, dtype=np.int32)
+    gaps = np.full((p, 3), np.inf)
+    for k in range(ev.act_u.shape[1]):
+        new = close[:, k].copy()
+        for j in range(3):
+            dup = (count > j) & (np.einsum("pi,pi->p", out_n[:, j], nrm[:, k]) > _PARALLEL_COS)
+            new &= ~dup
+        rows = np.flatnonzero(new)
+        slot = count[rows]
+        out_n[rows, slot] = nrm[rows, k]
+        out_l[rows, slot] = ev.act_leaf[rows, k]
+        gaps[rows, slot] = gap_all[rows, k]
+        count[rows] += 1
+    return count, out_n, out_l, gaps
+
+
+def _match(ev, leaf_ref: np.ndarray, nrm_ref: FloatArray, nref: np.ndarray):
+    """Find a vertex's own pieces among the active pieces at its new position.
+
+    A reference piece ``r`` (leaf ``leaf_ref[:, r]``, unit normal ``nrm_ref[:, r]``) is matched by
+    the candidate of the same leaf with the largest normal agreement, which must exceed
+    ``_MATCH_COS``; two references may not take the same candidate.
+
+    returns : u (p, 3), g (p, 3, 3) of the matched pieces (0 for unused rows), ok (p,) bool
+    """
+    p, kk = ev.act_leaf.shape
+    nrm = _unit(ev.act_g)
+    u = np.zeros((p, 3))
+    g = np.zeros((p, 3, 3))
+    ok = np.ones(p, dtype=bool)
+    taken = np.full((p, 3), -1)
+    rows = np.arange(p)
+    for r in range(3):
+        use = nref > r
+        score = np.einsum("pki,pi->pk", nrm, nrm_ref[:, r])
+        score = np.where(ev.act_leaf == leaf_ref[:, r, None], score, -np.inf)
+        for j in range(r):
+            has = taken[:, j] >= 0
+            score[rows[has], taken[has, j]] = -np.inf
+        best = np.argmax(score, axis=1)
+        good = score[rows, best] >= _MATCH_COS
+        ok &= good | ~use
+        sel = use & good
+        taken[sel, r] = best[sel]
+        u[sel, r] = ev.act_u[sel, best[sel]]
+        g[sel, r] = ev.act_g[sel, best[sel]]
+    return u, g, ok
+
+
+def project_to_pieces(
+    f,
+    x: FloatArray,
+    leaf_ref: np.ndarray,
+    nrm_ref: FloatArray,
+    nref: np.ndarray,
+    size: FloatArray,
+    delta: float,
+    tol_rel: float = 1e-3,
+    max_steps: int = 12,
+) -> tuple[FloatArray, np.ndarray, FloatArray]:
+    """Put each point back on the intersection of its own pieces, and check it is on u = 0.
+
+    Gauss-Newton steps ``x -= G^T (G G^T)^-1 u`` on the ``nref`` (1: a face, 2: an edge,
+    3: a corner) matched pieces, each capped at ``size``. A point is accepted when all its pieces
+    found again, each satisfies ``|u_r| <= tol_rel size |g_r|`` and the whole function does too:
+    a vertex pushed across a crease stays on the zero set of its piece but leaves ``u = 0``
+    (``u > 0`` beyond a convex crease, ``u < 0`` beyond a concave one), and is refused.
+
+    x : (p, 3); leaf_ref : (p, 3) int; nrm_ref : (p, 3, 3); nref : (p,) int in 1..3
+    size : (p,) local ``M f``; delta : active-set width for finding the pieces
+    returns : x_new (p, 3), ok (p,) bool, unit normals of the matched pieces (p, 3, 3)
+    """
+    x = x.copy()
+    p = x.shape[0]
+    ok = np.ones(p, dtype=bool)
+    done = np.zeros(p, dtype=bool)
+    nrm = nrm_ref.copy()
+    unused = np.arange(3)[None, :] >= nref[:, None]
+    fine = 1e-3 * tol_rel
+    for step in range(max_steps + 1):
+        run = np.flatnonzero(ok & ~done)
+        if run.size == 0:
+            break
+        ev = f.eval_active(x[run], delta)
+        u, g, found = _match(ev, leaf_ref[run], nrm_ref[run], nref[run])
+        gn = np.linalg.norm(g, axis=2)
+        res = np.where(unused[run], 0.0, np.abs(u) / np.where(gn > 0, gn, 1.0))
+        worst = res.max(axis=1)
+        nrm[run] = np.where(unused[run, :, None], nrm[run], _unit(g))
+        total = np.abs(ev.u) / np.maximum(np.linalg.norm(ev.g, axis=1), 1e-300)
+        settled = found & (worst <= fine * size[run])
+        last = step == max_steps
+        accept = found & (worst <= tol_rel * size[run]) & (total <= tol_rel * size[run])
+        finish = settled | last | ~found
+        ok[run[finish]] = accept[finish]
+        done[run[finish]] = True
+        go = ~finish
+        if not np.any(go):
+            break
+        ids = run[go]
+        G = g[go]
+        gram = G @ G.transpose(0, 2, 1) + np.where(unused[ids], 1.0, 0.0)[:, :, None] * np.eye(3)
+        lam = np.linalg.solve(gram, np.where(unused[ids], 0.0, u[go])[:, :, None])[:, :, 0]
+        dx = -np.einsum("pr,pri->pi", lam, G)
+        length = np.linalg.norm(dx, axis=1)
+        dx *= np.minimum(1.0, size[ids] / np.maximum(length, 1e-300))[:, None]
+        x[ids] += dx
+    return x, ok, nrm
+
+
+def boundary_vertices(tets: np.ndarray, faces: np.ndarray | None, n: int):
+    """Outward boundary faces (computed from ``tets`` when None) and (n,) bool boundary mask."""
+    if faces is None:
+        from meshing.quality import boundary_faces
+
+        faces = boundary_faces(tets)[0]
+    mask = np.zeros(n, dtype=bool)
+    mask[np.asarray(faces).ravel()] = True
+    return np.asarray(faces, dtype=np.int64), mask
+
+
+@dataclass
+class Constraints:
+    """How each vertex may move.
+
+    kind : (n,) int, INTERIOR / FACE / EDGE / FIXED
+    nref : (n,) int, the number of pieces a boundary vertex is held on (1 face, 2 edge,
+        3 corner; 0 for interior and Dirichlet vertices)
+    leaf : (n, 3) int32, leaf ids of those pieces (-1 where unused)
+    nrm : (n, 3, 3) float, their unit normals (rows) at the current position
+    """
+
+    kind: np.ndarray
+    nref: np.ndarray
+    leaf: np.ndarray
+    nrm: FloatArray
+
+    @property
+    def ncol(self) -> np.ndarray:
+        """(n,) int: degrees of freedom per vertex (3, 2, 1 or 0)."""
+        return _NCOL[self.kind]
+
+    def counts(self) -> dict[str, int]:
+        corner = (self.kind == FIXED) & (self.nref == 3)
+        out = {name: int(np.count_nonzero(self.kind == k)) for k, name in enumerate(KIND_NAMES)}
+        out["corner"] = int(np.count_nonzero(corner))
+        return out
+
+    def bases(self) -> FloatArray:
+        """Reduced basis ``L (n, 3, 3)``: the columns of ``Pr`` per vertex, zero-padded.
+
+        Interior: I3; face: the tangent plane ``[l1 l2]`` of the piece normal (C6); edge: the
+        tangent ``n_a x n_b`` (D22); fixed: none.
+        """
+        n = self.kind.shape[0]
+        L = np.zeros((n, 3, 3))
+        L[self.kind == INTERIOR] = np.eye(3)
+        face = np.flatnonzero(self.kind == FACE)
+        L[face, :, :2] = _tangent_plane(self.nrm[face, 0])
+        edge = np.flatnonzero(self.kind == EDGE)
+        L[edge, :, 0] = _unit(np.cross(self.nrm[edge, 0], self.nrm[edge, 1]))
+        return L
+
+
+def _signed_volumes6(points: FloatArray, tets: np.ndarray) -> FloatArray:
+    X = points[tets]
+    q = X[:, 1:] - X[:, :1]
+    return np.einsum("mi,mi->m", np.cross(q[:, 0], q[:, 1]), q[:, 2])
+
+
+def classify_boundary(
+    f,
+    points: FloatArray,
+    tets: np.ndarray,
+    faces: np.ndarray,
+    bmask: np.ndarray,
+    size: FloatArray,
+    boundary: str = "slip",
+) -> tuple[FloatArray, Constraints, dict]:
+    """Classify the boundary vertices and snap them onto their face, edge or corner (D22).
+
+    A boundary vertex is held on the distinct pieces of the CSG active set within
+    ``NEAR_CREASE_REL M f`` of its value, or within ``CREASE_REL M f`` if it lies on a sharp edge
+    of the boundary mesh: one piece makes a face vertex (2 tangent DOF), two an edge vertex
+    (1 DOF along ``n_a x n_b``), three with independent normals a corner (fixed). Each is then
+    projected onto its pieces (:func:`project_to_pieces`). A vertex whose projection fails, or
+    whose move inverts a tet, is put back and demoted (corner -> edge -> face -> fixed).
+    With ``boundary="fixed"`` every boundary vertex is fixed (Dirichlet).
+
+    points : (n, 3); tets : (m, 4); faces : (k, 3) outward; bmask : (n,) bool; size : (n,) M f
+    returns : snapped points (n, 3), Constraints, info dict (counts, snapped, demoted)
+    """
+    n = points.shape[0]
+    kind = np.zeros(n, dtype=np.int64)
+    nref = np.zeros(n, dtype=np.int64)
+    leaf = np.full((n, 3), -1, dtype=np.int32)
+    nrm = np.zeros((n, 3, 3))
+    bverts = np.flatnonzero(bmask)
+    points = points.copy()
+    info = {"snapped": 0, "demoted": 0, "max_snap_rel": 0.0}
+    if boundary == "fixed" or bverts.size == 0:
+        kind[bverts] = FIXED
+        return points, Constraints(kind, nref, leaf, nrm), info
+
+    sb = size[bverts]
+    ev = f.eval_active(points[bverts], CORNER_REL * float(sb.max()))
+    _, ln, ll, gaps = _distinct_pieces(ev, CORNER_REL * sb)
+    strict = np.count_nonzero(gaps <= max(CLASSIFY_REL, NEAR_CREASE_REL) * sb[:, None], axis=1)
+    loose = np.count_nonzero(gaps <= CREASE_REL * sb[:, None], axis=1)
+    sharp = _sharp_vertices(points, faces, n)[bverts]
+    count = np.clip(np.where(sharp, loose, strict), 1, 3)
+    vol3 = np.abs(np.einsum("pi,pi->p", np.cross(ln[:, 0], ln[:, 1]), ln[:, 2]))
+    # corners: only the vertex nearest to each true corner (within CORNER_REL) goes there
+    corner_like = (count == 3) | (sharp & (count == 2) & np.isfinite(gaps[:, 2]))
+    count = np.minimum(count, 2)
+    cand = np.flatnonzero(corner_like & (vol3 >= 0.05))
+    if cand.size:
+        three = np.full(cand.size, 3)
+        xc, ok, _ = project_to_pieces(
+            f, points[bverts[cand]], ll[cand], ln[cand], three, sb[cand], CORNER_REL * sb.max()
+        )
+        dist = np.linalg.norm(xc - points[bverts[cand]], axis=1) / sb[cand]
+        keep = ok & (dist <= CORNER_REL)
+        taken: list[FloatArray] = []
+        for j in np.flatnonzero(keep)[np.argsort(dist[keep])]:
+            if all(np.linalg.norm(xc[j] - c) > CREASE_REL * sb[cand[j]] for c in taken):
+                taken.append(xc[j])
+                count[cand[j]] = 3
+    nref[bverts] = count
+    leaf[bverts] = np.where(np.arange(3)[None, :] < count[:, None], ll, -1)
+    nrm[bverts] = ln
+
+    x0 = points.copy()
+    vol0 = _signed_volumes6(points, tets)
+    todo = bverts.copy()
+    delta = _SEARCH_REL * float(sb.max())
+    for _ in range(8):
+        if todo.size == 0:
+            break
+        held = todo[nref[todo] > 0]
+        points[todo] = x0[todo]
+        bad = held[:0]
+        if held.size:
+            x, ok, nn = project_to_pieces(
+                f, x0[held], leaf[held], nrm[held], nref[held], size[held], delta
+            )
+            points[held[ok]] = x[ok]
+            nrm[held[ok]] = nn[ok]
+            bad = held[~ok]
+        # every snapped vertex of a tet that flipped is a culprit, whichever round moved it
+        flipped = (_signed_volumes6(points, tets) <= 0) & (vol0 > 0)
+        moved = np.any(points != x0, axis=1)
+        culprits = np.unique(tets[flipped].ravel())
+        todo = np.union1d(bad, culprits[moved[culprits]])
+        todo = todo[nref[todo] > 0]
+        nref[todo] -= 1
+        info["demoted"] += int(todo.size)
+        leaf[todo] = np.where(np.arange(3)[None, :] < nref[todo, None], leaf[todo], -1)
+    points[todo] = x0[todo]
+    nref[todo] = 0
+    leaf[todo] = -1
+    while True:
+        flipped = (_signed_volumes6(points, tets) <= 0) & (vol0 > 0)
+        culprits = np.unique(tets[flipped].ravel())
+        culprits = culprits[np.any(points[culprits] != x0[culprits], axis=1)]
+        if culprits.size == 0:
+            break
+        points[culprits] = x0[culprits]
+        nref[culprits] = 0
+        leaf[culprits] = -1
+    nb = nref[bverts]
+    kind[bverts] = np.select([nb == 1, nb == 2], [FACE, EDGE], FIXED)
+    kind[bverts[nb == 0]] = FIXED
+    move = np.linalg.norm(points - x0, axis=1) / size
+    info["snapped"] = int(np.count_nonzero(move > 0))
+    info["max_snap_rel"] = float(move.max(initial=0.0))
+    return points, Constraints(kind, nref, leaf, nrm), info
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. the reduced system (13): assembly and the two solvers
+
+
+class ReducedSystem:
+    """The reduced system (13) in padded form, with the fixed 3x3 block pattern of the mesh.
+
+    Every vertex keeps three unknowns, the coefficients of the columns of its basis ``L_v``
+    (:meth:`Constraints.bases`); unknowns past ``ncol[v]`` (zero columns) get an identity
+    diagonal and a zero right-hand side, so they stay 0 and ``Pr^T H Pr`` is exactly the
+    submatrix of the other unknowns. Element matrices are reduced tet by tet,
+    ``L_b^T H_k L_b`` with ``L_b = diag(L_v0, .., L_v3)`` (12 x 12), and summed into the vertex
+    block pattern (BSR, blocks ``(3, 3)``) with one ``bincount`` per iteration.
+
+    tets : (m, 4) int; ncol : (n,) int in 0..3
+    """
+
+    def __init__(self, tets: np.ndarray, ncol: np.ndarray) -> None:
+        n, m = ncol.shape[0], tets.shape[0]
+        self.n, self.m, self.tets = n, m, tets
+        self.pad = np.arange(3)[None, :] >= ncol[:, None]
+        self.ndof = int(np.count_nonzero(~self.pad))
+        key, inv = np.unique((tets[:, :, None] * n + tets[:, None, :]).ravel(), return_inverse=True)
+        rows = key // n
+        self.indices = (key % n).astype(np.int32)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+        self.nblocks = key.shape[0]
+        self.diag_pos = np.flatnonzero(rows == self.indices)
+        self.blk_idx = (inv.reshape(m, 16)[:, :, None] * 9 + np.arange(9)).reshape(m, 144)
+        self.vtx_idx = (tets[:, :, None] * 3 + np.arange(3)).ravel()
+        self.dia_idx = (tets[:, :, None] * 9 + np.arange(9)).reshape(m, 36)
+
+    def vertex_sum(self, G: FloatArray) -> FloatArray:
+        """Sum element vectors ``(m, 4, 3)`` into vertex vectors ``(n, 3)``."""
+        r = np.bincount(self.vtx_idx, weights=G.ravel(), minlength=3 * self.n)
+        return r.reshape(self.n, 3)
+
+    def gradient(self, G: FloatArray, L: FloatArray) -> FloatArray:
+        """Reduced gradient ``Pr^T R`` as (n, 3), zero at padded unknowns.
+
+        G : (n, 3) vertex gradient; L : (n, 3, 3) bases
+        """
+        return np.where(self.pad, 0.0, np.einsum("nic,ni->nc", L, G))
+
+    def blocks(self, Hr: FloatArray, rows: np.ndarray | None = None) -> FloatArray:
+        """(nblocks, 3, 3) blocks ``L_i^T H_ij L_j`` in the BSR pattern, summed over the tets
+        ``rows`` (all when None) whose reduced Hessians are ``Hr (len(rows), 12, 12)``."""
+        k = Hr.shape[0]
+        idx = self.blk_idx if rows is None else self.blk_idx[rows]
+        h = Hr.reshape(k, 4, 3, 4, 3).transpose(0, 1, 3, 2, 4)
+        out = np.bincount(idx.ravel(), weights=h.ravel(), minlength=9 * self.nblocks)
+        return out.reshape(self.nblocks, 3, 3)
+
+    def vertex_blocks(self, Hr: FloatArray, rows: np.ndarray | None = None) -> FloatArray:
+        """(n, 3, 3) diagonal blocks ``L_i^T H_ii L_i`` only (block-diagonal method), summed
+        over the tets ``rows`` as :meth:`blocks`."""
+        idx = self.dia_idx if rows is None else self.dia_idx[rows]
+        d = np.stack([Hr[:, 3 * a : 3 * a + 3, 3 * a : 3 * a + 3] for a in range(4)], axis=1)
+        out = np.bincount(idx.ravel(), weights=d.ravel(), minlength=9 * self.n)
+        return out.reshape(self.n, 3, 3)
+
+    def expand(self, a: FloatArray, L: FloatArray) -> FloatArray:
+        """Vertex displacements ``dZ = Pr a`` (n, 3) from the coefficients ``a (n, 3)``."""
+        return np.einsum("nic,nc->ni", L, np.where(self.pad, 0.0, a))
+
+
+SPLU_MAX_DOF = 3_000
+"""Reduced systems up to this size are factorized by ``splu``, larger ones solved by CG
+preconditioned with the inverse vertex blocks (block Jacobi). SuperLU fills in heavily on
+3-D meshes (14 x the nonzeros at 4.5k unknowns, 0.3-0.5 s), while CG reaches a relative
+residual of 1e-3 in about 60 iterations (10 ms) there."""
+
+CG_RTOL, CG_MAXITER = 1e-3, 300
+"""Inexact Newton: CG stops at this relative residual (any CG iterate is a descent direction)."""
+
+FULL_MAX_TETS = 1_000_000
+"""``method="auto"`` uses the full Newton method up to this many tets, then the block-diagonal
+method."""
+
+_LM_START, _LM_UP, _LM_DOWN, _LM_MAX = 1e-4, 10.0, 3.0, 1e6
+"""Levenberg-Marquardt: start, factor on a failed line search, divisor on success, give-up."""
+
+
+def _damped(blocks: FloatArray, pad: np.ndarray, lam: float) -> FloatArray:
+    """Vertex blocks with ``lam diag`` added and the identity on padded unknowns.
+
+    blocks : (n, 3, 3); pad : (n, 3) bool
+    """
+    dg = np.einsum("nii->ni", blocks)
+    floor = 1e-12 * max(float(dg.max(initial=0.0)), 1e-300)
+    out = blocks.copy()
+    out[:, [0, 1, 2], [0, 1, 2]] = np.where(pad, 1.0, dg + lam * np.maximum(dg, floor) + floor)
+    return out
+
+
+def _solve_full(sys_: ReducedSystem, blocks: FloatArray, rhs: FloatArray, lam: float):
+    """Solve ``(Pr^T H Pr + lam diag) a = rhs`` (padded form); returns ``a (n, 3)``.
+
+    blocks : (nblocks, 3, 3) from :meth:`ReducedSystem.blocks`; rhs : (n, 3)
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    data = blocks.copy()
+    data[sys_.diag_pos] = _damped(blocks[sys_.diag_pos], sys_.pad, lam)
+    n3 = 3 * sys_.n
+    A = sp.bsr_matrix((data, sys_.indices, sys_.indptr), shape=(n3, n3))
+    b = rhs.ravel()
+    if sys_.ndof <= SPLU_MAX_DOF:
+        return spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A").solve(b).reshape(-1, 3)
+    dinv = np.linalg.inv(data[sys_.diag_pos])
+    a, _ = _pcg(A, b, lambda r: np.einsum("nij,nj->ni", dinv, r.reshape(-1, 3)).ravel())
+    return a.reshape(-1, 3)
+
+
+def _dot(a: FloatArray, b: FloatArray) -> float:
+    # einsum, not BLAS: a threaded BLAS ddot on a loaded machine costs 10-100 x more here
+    return float(np.einsum("i,i->", a, b))
+
+
+def _pcg(A, b: FloatArray, precond, rtol: float = CG_RTOL, maxiter: int = CG_MAXITER):
+    """Preconditioned conjugate gradients from ``x = 0`` for SPD ``A``; returns (x, iterations).
+
+    Every iterate is a descent direction of the quadratic model, so stopping early is safe.
+    """
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = precond(r)
+    p = z.copy()
+    rz = _dot(r, z)
+    stop = rtol * np.sqrt(_dot(b, b))
+    k = 0
+    while k < maxiter:
+        k += 1
+        Ap = A @ p
+        pAp = _dot(p, Ap)
+        if not pAp > 0:
+            break
+        alpha = rz / pAp
+        x += alpha * p
+        r -= alpha * Ap
+        if np.sqrt(_dot(r, r)) <= stop:
+            break
+        z = precond(r)
+        rz_new = _dot(r, z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x, k
+
+
+def _solve_blocks(sys_: ReducedSystem, vblocks: FloatArray, rhs: FloatArray, lam: float):
+    """Independent per-vertex systems ``(B_i + lam diag B_i) a_i = r_i`` (Ivanenko-Charakhch'yan:
+    the off-diagonal blocks of (13) dropped). vblocks : (n, 3, 3); rhs : (n, 3)."""
+    B = _damped(vblocks, sys_.pad, lam)
+    return np.linalg.solve(B, np.where(sys_.pad, 0.0, rhs)[:, :, None])[:, :, 0]
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. the optimization loop: Newton iterations, line search (14), eps-continuation (D21)
+
+F_SCALE = 1.2
+"""``M f(x) = F_SCALE h(x)``: the strut scale of the self-organization (D2), the unit of the
+boundary tolerances here."""
+
+ARMIJO = 1e-4
+TAU_MIN = 1e-3
+FTOL = 1e-9
+"""Stop when the relative decrease of F in an iteration falls below this (ALGORITHM.md 7)."""
+
+EPS_START = 1.0
+"""First eps of the continuation, in units of the target volume (D21)."""
+
+EXPAND = 3
+"""After an accepted full step, up to this many doublings of it are tried (a sliver's vertex
+moves only about half its distance to the barrier per Newton step)."""
+
+FACE_DEV_REL = 0.05
+"""A line-search step may not move a boundary face's centroid farther from u = 0 than it was in
+the input or than this many ``M f``, whichever is larger: vertices next to a crease that slide
+away from it would otherwise deepen the chamfer of a face bridging the crease (D2 at h = 0.25:
+0.08 h -> 0.17 h)."""
+
+UNTANGLE_BELOW = 0.0
+"""The eps-continuation starts when the smallest ``det S`` is at most this."""
+
+METHODS = ("auto", "newton", "block")
+BOUNDARY = ("slip", "fixed")
+
+
+@dataclass
+class OptimizeResult:
+    """The optimized points (same order and connectivity), JSON-ready statistics and how each
+    vertex was allowed to move.
+
+    points : (n, 3) float; kind : (n,) int, INTERIOR / FACE / EDGE / FIXED; stats : dict
+    """
+
+    points: FloatArray
+    stats: dict[str, Any]
+    kind: np.ndarray | None = None
+
+
+def _sizes(sizing, x: FloatArray) -> FloatArray:
+    """Target edge length ``h(x)`` from a SizingField, a callable or a number."""
+    if callable(sizing):
+        return np.asarray(sizing(x), dtype=np.float64)
+    return np.full(x.shape[0], float(sizing))
+
+
+def _min_det(X: FloatArray, s: FloatArray) -> float:
+    return float(np.linalg.det(element_jacobians(X, s)).min(initial=np.inf))
+
+
+def _dihedral_extremes(points: FloatArray, tets: np.ndarray) -> tuple[float, float]:
+    from meshing.quality import dihedral_angles
+
+    if len(tets) == 0:
+        return float("nan"), float("nan")
+    dih = dihedral_angles(points, tets)
+    return float(dih.min()), float(dih.max())
+
+
+SHARP_KEEP_MARGIN = 2.0
+"""A boundary edge sharper than ``SHARP_ANGLE`` in the input must stay sharper than
+``min(its input angle, SHARP_ANGLE + SHARP_KEEP_MARGIN)`` degrees (the referee's sharp-edge
+recovery must not drop: D1's concave circles turn by only 40 degrees)."""
+
+
+def _normal_jump(points: FloatArray, pair: np.ndarray) -> FloatArray:
+    """Angle (degrees) between the normals of the face pairs ``pair (e, 2, 3)``."""
+    X = points[pair]  # (e, 2, 3, 3)
+    n = _unit(np.cross(X[:, :, 1] - X[:, :, 0], X[:, :, 2] - X[:, :, 0]))
+    return np.degrees(np.arccos(np.clip(np.einsum("ei,ei->e", n[:, 0], n[:, 1]), -1.0, 1.0)))
+
+
+def _sharp_edge_faces(points: FloatArray, faces: np.ndarray) -> tuple[np.ndarray, FloatArray]:
+    """The face pairs ``(e, 2)`` of the boundary edges whose normals jump by more than
+    ``SHARP_ANGLE`` and the angle each must keep (:data:`SHARP_KEEP_MARGIN`)."""
+    if len(faces) == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0)
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    owner = np.repeat(np.arange(len(faces)), 3)
+    key = e[:, 0] * (int(faces.max()) + 1) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    first = np.flatnonzero((k[:-1] == k[1:]) & np.r_[True, k[1:-1] != k[:-2]])
+    single = np.r_[k[1:-1] != k[2:], True][first] if len(k) > 2 else np.ones(len(first), bool)
+    first = first[single]  # edges in exactly two faces
+    pairs = np.stack([owner[order[first]], owner[order[first + 1]]], axis=1)
+    ang = _normal_jump(points, faces[pairs])
+    keep = ang > SHARP_ANGLE
+    return pairs[keep], np.minimum(ang[keep], SHARP_ANGLE + SHARP_KEEP_MARGIN)
+
+
+class _LineSearch:
+    """Trial points ``V(Z + tau dZ)`` and the Armijo test (14).
+
+    Face and edge vertices are projected back onto their pieces (:func:`project_to_pieces`);
+    a vertex whose projection fails (it left its surface or edge, or slid across a crease) is
+    frozen for the rest of this line search and the trial is repeated without its move.
+    """
+
+    def __init__(
+        self,
+        f,
+        tets,
+        cons: Constraints,
+        size: FloatArray,
+        delta: float,
+        faces: np.ndarray,
+        face_dev0: FloatArray,
+        points0: FloatArray,
+    ) -> None:
+        self.f, self.tets, self.cons, self.size, self.delta = f, tets, cons, size, delta
+        self.slide = np.flatnonzero((cons.kind == FACE) | (cons.kind == EDGE))
+        self.faces = faces
+        fsize = size[faces].mean(axis=1)
+        self.face_allowed = np.maximum(face_dev0, FACE_DEV_REL * fsize)
+        self.sharp_faces, self.sharp_min = _sharp_edge_faces(points0, faces)
+
+    def face_deviation(self, Z: FloatArray, which: np.ndarray) -> FloatArray:
+        """|u| / |grad u| at the centroids of the boundary faces ``which``."""
+        u, g = self.f.eval(Z[self.faces[which]].mean(axis=1))
+        return np.abs(u) / np.maximum(np.linalg.norm(g, axis=1), 1e-300)
+
+    def trial(self, Z: FloatArray, step: FloatArray, frozen: np.ndarray):
+        """Returns the trial points, the unit normals of the moved sliding vertices (their ids)
+        and the ids of sliding vertices that failed: their projection failed, or a boundary
+        face of theirs moved its centroid farther from u = 0 than allowed (its distance in
+        the input or ``FACE_DEV_REL M f``, whichever is larger)."""
+        Zt = Z + step
+        mv = self.slide[~frozen[self.slide] & np.any(step[self.slide] != 0, axis=1)]
+        if mv.size == 0:
+            return Zt, mv, np.zeros((0, 3, 3)), mv
+        c = self.cons
+        x, ok, nrm = project_to_pieces(
+            self.f, Zt[mv], c.leaf[mv], c.nrm[mv], c.nref[mv], self.size[mv], self.delta
+        )
+        Zt[mv] = x
+        bad = mv[~ok]
+        moved = np.zeros(Z.shape[0], dtype=bool)
+        moved[mv[ok]] = True
+        which = np.flatnonzero(moved[self.faces].any(axis=1))
+        if which.size:
+            far = which[self.face_deviation(Zt, which) > self.face_allowed[which]]
+            if far.size:
+                culprits = self.faces[far].ravel()
+                bad = np.union1d(bad, culprits[moved[culprits]])
+        if self.sharp_faces.size:
+            pair = self.faces[self.sharp_faces]  # (e, 2, 3)
+            near = np.flatnonzero(moved[pair.reshape(-1, 6)].any(axis=1))
+            if near.size:
+                ang = _normal_jump(Zt, pair[near])
+                dull = near[ang < self.sharp_min[near]]
+                if dull.size:
+                    culprits = pair[dull].ravel()
+                    bad = np.union1d(bad, culprits[moved[culprits]])
+        return Zt, mv, nrm, bad
+
+    def search(self, Z, dZ, F0, grad_v, energy, tau0):
+        """Armijo backtracking: (Z_new, F_new, tau, (ids, normals), frozen count) or None."""
+        frozen = np.zeros(Z.shape[0], dtype=bool)
+        tau = tau0
+        while tau >= TAU_MIN * tau0:
+            for _ in range(4):
+                step = tau * dZ
+                step[frozen] = 0.0
+                Zt, mv, nrm, bad = self.trial(Z, step, frozen)
+                if bad.size == 0:
+                    break
+                frozen[bad] = True
+            else:
+                tau *= 0.5
+                continue
+            slope = float(np.einsum("ni,ni->", grad_v, step))
+            if slope >= 0:
+                return None
+            Ft = energy(Zt)
+            if Ft <= F0 + ARMIJO * slope:
+                best = (Zt, Ft, tau, (mv, nrm), int(frozen.sum()))
+                if tau == tau0 == 1.0 and EXPAND > 1:
+                    best = self._expand(Z, dZ, frozen, energy, best)
+                return best
+            tau *= 0.5
+        return None
+
+    def _expand(self, Z, dZ, frozen, energy, best):
+        """After a full step is accepted, try 2, 4, .. times it while F keeps decreasing."""
+        tau = 1.0
+        for _ in range(EXPAND):
+            tau *= 2.0
+            step = tau * dZ
+            step[frozen] = 0.0
+            Zt, mv, nrm, bad = self.trial(Z, step, frozen)
+            if bad.size:
+                break
+            Ft = energy(Zt)
+            if not Ft < best[1]:
+                break
+            best = (Zt, Ft, tau, (mv, nrm), best[4])
+        return best
+
+
+SHARPEN_POWERS = (4.0, 8.0, 16.0)
+"""After the functional F of the paper has converged, the optimizer minimizes
+``sum_k w_k phi_k^p`` from there for these powers in turn (same constraints, solver and line
+search): the power weights the few worst tets, whose vertices the minimum of F trades against
+their many good neighbours, ever more like a max-norm. On the benchmark cases F's minimum leaves
+the worst tets at 14-18 degrees; the powers lift them to 17-22 degrees in 10-18 iterations."""
+
+SWITCH_FTOL = 1e-6
+"""Relative decrease of F below which the first phase hands over to the sharpening phase (its
+last iterations before the 1e-9 of ALGORITHM.md change angles by < 0.01 degree)."""
+
+SHARPEN_FTOL = 1e-7
+"""Stop rule of the sharpening phase (relative decrease of its functional)."""
+
+SHARPEN_ITERATIONS = 6
+"""Most iterations of the sharpening phase."""
+
+REUSE_REL, REUSE_DET = 3e-2, 0.1
+"""Element Hessians are reused from an earlier iteration while none of the tet's vertices has
+moved more than ``REUSE_REL`` target sizes since, its ``det S`` has not changed by more than
+``REUSE_DET`` relatively (a sliver's Hessian changes fast), and ``eps``, the power and the
+target size are unchanged (the latter within ``REUSE_REL``): after the first iterations only
+the tets around the worst ones still move, and the Hessians are the dominant cost. The
+gradient is always exact, and any SPD approximation of the Hessian still gives a descent
+direction for the line search."""
+
+
+class _ElementCache:
+    """Reduced element Hessians ``(m, 12, 12)``, their assembled system blocks and the tets'
+    dihedral extremes, recomputed only for the tets that moved (:data:`REUSE_REL`).
+
+    The blocks are updated by adding the assembled change of the recomputed tets, so an
+    iteration late in the run costs little more than its gradient. The dihedral extremes
+    serve the progress reports; the final figures are computed afresh.
+    """
+
+    def __init__(self, system: ReducedSystem, method: str, tets: np.ndarray) -> None:
+        self.system, self.method, self.tets = system, method, tets
+        self.X: FloatArray = np.zeros((0, 4, 3))
+        self.s: FloatArray = np.zeros(0)
+        self.d: FloatArray = np.zeros(0)
+        self.H: FloatArray | None = None
+        self.blocks: FloatArray | None = None
+        self.Xa: FloatArray | None = None
+        self.dmin: FloatArray = np.zeros(0)
+        self.dmax: FloatArray = np.zeros(0)
+        self.key: tuple[float, float] | None = None
+        self.computed = 0
+        self.last = 0
+
+    def _assemble(self, H: FloatArray, rows: np.ndarray | None) -> FloatArray:
+        if self.method == "newton":
+            return self.system.blocks(H, rows)
+        return self.system.vertex_blocks(H, rows)
+
+    def update(
+        self, X: FloatArray, s: FloatArray, bases: FloatArray, eps: float, power: float
+    ) -> FloatArray:
+        """Bring the cache up to date; returns the assembled blocks (``(nblocks, 3, 3)`` for
+        Newton, ``(n, 3, 3)`` for the block-diagonal method).
+
+        X : (m, 4, 3); s : (m,); bases : (m, 4, 3, 3)
+        """
+        d = np.linalg.det(element_jacobians(X, s))
+        full = self.H is None or self.key != (eps, power)
+        if full:
+            redo = np.arange(X.shape[0])
+        else:
+            move = np.abs(X - self.X).max(axis=(1, 2)) / s
+            stale = (move > REUSE_REL) | (np.abs(s / self.s - 1.0) > REUSE_REL)
+            stale |= np.abs(d - self.d) > REUSE_DET * np.minimum(np.abs(d), np.abs(self.d))
+            redo = np.flatnonzero(stale)
+        self.key = (eps, power)
+        self.last = int(redo.size)
+        self.computed += self.last
+        if full:
+            _, _, self.H = element_derivatives(X, s, eps, bases=bases, power=power)
+            self.X, self.s, self.d = X.copy(), s.copy(), d
+            self.blocks = self._assemble(self.H, None)
+        elif redo.size:
+            _, _, H = element_derivatives(X[redo], s[redo], eps, bases=bases[redo], power=power)
+            self.blocks += self._assemble(H - self.H[redo], redo)
+            self.H[redo], self.X[redo], self.s[redo], self.d[redo] = H, X[redo], s[redo], d[redo]
+        return self.blocks
+
+    def angles(self, X: FloatArray, s: FloatArray) -> tuple[float, float]:
+        """Min and max dihedral angle (degrees) of the tets ``X (m, 4, 3)``, recomputing only
+        the tets whose vertices moved more than ``1e-3 s`` since their last evaluation."""
+        from meshing.quality import dihedral_angles
+
+        if self.Xa is None:
+            redo = np.arange(X.shape[0])
+            self.Xa = X.copy()
+            self.dmin, self.dmax = np.empty(X.shape[0]), np.empty(X.shape[0])
+        else:
+            redo = np.flatnonzero(np.abs(X - self.Xa).max(axis=(1, 2)) > 1e-3 * s)
+        if redo.size:
+            Xr = X[redo].reshape(-1, 3)
+            dih = dihedral_angles(Xr, np.arange(Xr.shape[0]).reshape(-1, 4))
+            self.dmin[redo], self.dmax[redo] = dih.min(axis=1), dih.max(axis=1)
+            self.Xa[redo] = X[redo]
+        return float(self.dmin.min(initial=np.inf)), float(self.dmax.max(initial=-np.inf))
+
+
+def optimize_mesh(
+    points: FloatArray,
+    tets: np.ndarray,
+    f,
+    sizing,
+    *,
+    boundary: str = "slip",
+    faces: np.ndarray | None = None,
+    method: str = "auto",
+    max_iterations: int = 50,
+    sharpen: bool = True,
+    progress: Callable[[int, int, dict], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+) -> OptimizeResult:
+    """Move the vertices, connectivity fixed, to minimize the distortion functional F.
+
+    Phase 1 minimizes F of the paper (with the eps-continuation while tets are inverted) until
+    its relative decrease falls below ``SWITCH_FTOL`` (``FTOL`` without sharpening); phase 2
+    (``sharpen``) then minimizes ``sum w phi^p`` for each p of ``SHARPEN_POWERS`` until
+    ``SHARPEN_FTOL`` or ``SHARPEN_ITERATIONS``.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Vertices (not modified).
+    tets : (m, 4) int
+        Tetrahedra; inverted ones are allowed (they are untangled by the eps-continuation).
+    f : Implicit
+        The domain's implicit function (``eval_active`` is used to classify and project the
+        boundary vertices).
+    sizing : SizingField, callable ``h(x)`` or float
+        Target edge length; the targets are ``M' h(c_k)`` with the volume-matched ``M'`` (D20).
+    boundary : ``"slip"`` or ``"fixed"``
+        Slip: boundary vertices slide on their face or sharp edge, corners stay (D22);
+        fixed: boundary vertices do not move (Dirichlet).
+    faces : (k, 3) int, optional
+        Outward boundary triangles (computed from ``tets`` when omitted).
+    method : ``"auto"``, ``"newton"`` (full sparse Newton) or ``"block"`` (block-diagonal)
+        ``auto`` picks Newton up to ``FULL_MAX_TETS`` tets.
+    max_iterations : int
+        Most Newton iterations of phase 1 (all eps stages together); phase 2 adds at most
+        ``SHARPEN_ITERATIONS``.
+    sharpen : bool
+        Run phase 2.
+    progress : callable ``(iteration, total, info)``, optional
+        Called after every iteration; ``info`` has ``phase``, ``min_dihedral``,
+        ``max_dihedral``, ``F``, ``eps``, ``inverted``, ``tau``, ``lambda``, ``frozen``.
+    cancel : callable returning bool, optional
+        Polled every iteration; True raises ``MeshingError`` with code ``canceled``.
+
+    Returns
+    -------
+    OptimizeResult
+        ``points (n, 3)`` and ``stats``: method, iterations, time_s, F and dihedral extremes and
+        inverted counts before and after, the eps schedule, vertex kinds, stop reason.
+    """
+    from meshing._typing import as_cells, as_points
+    from meshing.errors import MeshingError
+
+    t_start = time.perf_counter()
+    if boundary not in BOUNDARY:
+        raise ValueError(f"`boundary` must be one of {BOUNDARY}, got {boundary!r}")
+    if method not in METHODS:
+        raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
+    points_in = as_points(points)
+    Z = points_in.copy()
+    tets = as_cells(tets, 4, "tets")
+    n, m = Z.shape[0], tets.shape[0]
+    if method == "auto":
+        method = "newton" if m <= FULL_MAX_TETS else "block"
+    faces, bmask = boundary_vertices(tets, faces, n)
+
+    size_v = F_SCALE * _sizes(sizing, Z)
+    dmin_before, dmax_before = _dihedral_extremes(Z, tets)
+    inverted_before = int(np.count_nonzero(_signed_volumes6(Z, tets) <= 0))
+    Z, cons, snap = classify_boundary(f, Z, tets, faces, bmask, size_v, boundary)
+    system = ReducedSystem(tets, cons.ncol)
+    delta = _SEARCH_REL * float(size_v[bmask].max(initial=size_v.max(initial=1.0)))
+    u0, g0 = (
+        f.eval(points_in[faces].mean(axis=1))
+        if len(faces) and boundary == "slip"
+        else (
+            np.zeros(len(faces)),
+            np.ones((len(faces), 3)),
+        )
+    )
+    face_dev0 = np.abs(u0) / np.maximum(np.linalg.norm(g0, axis=1), 1e-300)
+    search = _LineSearch(f, tets, cons, size_v, delta, faces, face_dev0, points_in)
+    cache = _ElementCache(system, method, tets)
+
+    def targets(Zc: FloatArray) -> FloatArray:
+        return target_sizes(Zc, tets, _sizes(sizing, Zc[tets].mean(axis=1)))
+
+    s = targets(Z)
+    d_min = _min_det(Z[tets], s)
+    eps = 0.0 if d_min > UNTANGLE_BELOW else EPS_START
+    F_before = float(element_energy(Z[tets], s, 0.0).sum()) if d_min > 0 else float("inf")
+    w_total = float(UNIT_VOLUME * np.sum(s**3))
+    lam = _LM_START
+    power, phase, phase_it = 1.0, 1, 0
+    total = max_iterations + (SHARPEN_ITERATIONS * len(SHARPEN_POWERS) if sharpen else 0)
+    history: list[dict[str, Any]] = []
+    eps_schedule: list[float] = []
+    reason = "max_iterations"
+    it = 0
+
+    def next_phase() -> bool:
+        """Switch to the next sharpening power; False when there is none left."""
+        nonlocal power, phase, phase_it, lam
+        if phase > len(SHARPEN_POWERS) or not sharpen or eps > 0:
+            return False
+        power, phase, phase_it, lam = SHARPEN_POWERS[phase - 1], phase + 1, 0, _LM_START
+        return True
+
+    while True:
+        limit = max_iterations if phase == 1 else SHARPEN_ITERATIONS
+        if phase_it >= limit:
+            if next_phase():
+                continue
+            break
+        if cancel is not None and cancel():
+            raise MeshingError("the job was canceled", code="canceled")
+        it += 1
+        phase_it += 1
+        s = targets(Z)
+        X = Z[tets]
+        L = cons.bases()
+        Lt = L[tets]
+        E, G, _ = element_derivatives(X, s, eps, hessian="none", power=power)
+        blocks = cache.update(X, s, Lt, eps, power)
+        F0 = float(E.sum())
+        grad_v = system.vertex_sum(G)
+        R = system.gradient(grad_v, L)
+
+        def energy(Zt: FloatArray, s=s, eps=eps, power=power) -> float:
+            return float(element_energy(Zt[tets], s, eps, power=power).sum())
+
+        found = None
+        while lam <= _LM_MAX:
+            if method == "newton":
+                a = _solve_full(system, blocks, -R, lam)
+            else:
+                a = _solve_blocks(system, blocks, -R, lam)
+            dZ = system.expand(a, L)
+            move = np.linalg.norm(dZ, axis=1) / size_v
+            tau0 = min(1.0, 1.0 / max(float(move.max(initial=0.0)), 1e-300))
+            found = search.search(Z, dZ, F0, grad_v, energy, tau0)
+            if found is not None:
+                break
+            lam *= _LM_UP
+        eps_schedule.append(float(eps))
+        if found is None:
+            lam = _LM_START
+            if next_phase():
+                continue
+            reason = "line_search"
+            break
+        Z, F1, tau, (mv, nrm), frozen = found
+        cons.nrm[mv] = np.where(
+            (np.arange(3)[None, :] < cons.nref[mv, None])[:, :, None], nrm, cons.nrm[mv]
+        )
+        lam = max(lam / _LM_DOWN, 1e-12)
+        dec = (F0 - F1) / max(abs(F0), 1e-300)
+        d_min = _min_det(Z[tets], s)
+        eps_used = eps
+        if eps > 0:
+            # D21: sigma from the decrease, target mu_t, then the next eps (0 once valid)
+            sigma = max(dec, 0.1)
+            mu_t = (1.0 - sigma) * float(chi(np.array([d_min]), eps)[0][0])
+            eps = float(2.0 * np.sqrt(mu_t * (mu_t - d_min))) if d_min < mu_t else 0.0
+        dmn, dmx = cache.angles(Z[tets], s)
+        info = {
+            "iteration": it,
+            "phase": phase,
+            "F": F1 / w_total,
+            "eps": eps_used,
+            "tau": tau,
+            "lambda": lam,
+            "frozen": frozen,
+            "hessians": cache.last,
+            "min_dihedral": dmn,
+            "max_dihedral": dmx,
+            "inverted": int(np.count_nonzero(_signed_volumes6(Z, tets) <= 0)),
+        }
+        history.append(info)
+        if progress is not None:
+            progress(it, total, info)
+        if eps_used == 0.0 and eps == 0.0:
+            tol = SHARPEN_FTOL if phase > 1 else (SWITCH_FTOL if sharpen else FTOL)
+            if dec < tol:
+                if next_phase():
+                    continue
+                reason = "converged"
+                break
+
+    s = targets(Z)
+    vol6 = _signed_volumes6(Z, tets)
+    inverted_after = int(np.count_nonzero(vol6 <= 0))
+    F_after = float(element_energy(Z[tets], s, 0.0).sum()) if inverted_after == 0 else np.inf
+    dmin_after, dmax_after = _dihedral_extremes(Z, tets)
+    stats = {
+        "method": method,
+        "boundary": boundary,
+        "iterations": len(history),
+        "iterations_sharpen": sum(1 for h in history if h["phase"] > 1),
+        "stop": reason,
+        "time_s": time.perf_counter() - t_start,
+        "F_before": _finite(F_before / w_total),
+        "F_after": _finite(F_after / float(UNIT_VOLUME * np.sum(s**3))),
+        "min_dihedral_before": dmin_before,
+        "max_dihedral_before": dmax_before,
+        "min_dihedral_after": dmin_after,
+        "max_dihedral_after": dmax_after,
+        "inverted_before": inverted_before,
+        "inverted_after": inverted_after,
+        "eps_schedule": eps_schedule,
+        "vertices": cons.counts(),
+        "snapping": snap,
+        "reduced_dof": system.ndof,
+        "hessians_computed": cache.computed,
+        "history": history,
+    }
+    return OptimizeResult(points=Z, stats=stats, kind=cons.kind.copy())
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None

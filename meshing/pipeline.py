@@ -3,7 +3,7 @@
 Stages, each reported through the ``progress`` callback:
 ``seed`` (validation, pre-flight estimate, Euler characteristic target), ``organize``
 (self-organization with sculpting and sharpening), ``optimize`` (variational optimization,
-when available), ``report`` (quality measures).
+``options.optimize``, default on), ``report`` (quality measures).
 """
 
 from __future__ import annotations
@@ -88,6 +88,98 @@ def face_tags(f, points: FloatArray, faces: IntArray) -> np.ndarray:
     c = points[faces].mean(axis=1)
     _, _, leaf = f.eval_leaf(c)
     return np.asarray(f.leaf_tags, dtype=np.int32)[leaf]
+
+
+OPT_PROXIMITY_H = 0.05
+"""Boundary vertices must stay within this many h of u = 0 (|u| / |grad u|) after optimization."""
+
+OPT_VOLUME_REL = 0.005
+"""The optimized mesh's volume must stay within this share of the input's."""
+
+
+def _fidelity(f, points: FloatArray, tets: IntArray, faces: IntArray, h: float) -> dict:
+    """The figures the optimizer must not worsen: inverted tets, boundary proximity (in h),
+    volume, the number of sharp boundary edges (faces meeting at more than 30 degrees)."""
+    from meshing.quality import sharp_edges, tet_volumes
+
+    vol = tet_volumes(points, tets)
+    b = np.unique(faces)
+    u, g = f.eval(points[b])
+    prox = np.abs(u) / np.maximum(np.linalg.norm(g, axis=1), 1e-300) / h
+    return {
+        "inverted": int(np.count_nonzero(vol <= 0)),
+        "proximity_max_h": float(prox.max(initial=0.0)),
+        "volume": float(vol.sum()),
+        "sharp_edges": int(len(sharp_edges(points, faces, 30.0))),
+    }
+
+
+def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
+    """The ``optimize`` stage: variational optimization with the fidelity guard.
+
+    The optimized points are kept only if they have no inverted tet, every boundary vertex
+    within ``OPT_PROXIMITY_H`` h of u = 0 (or no farther than before) and the volume within
+    ``OPT_VOLUME_REL`` of the input's; otherwise the input is kept and the report says why
+    (``optimization.rejected``), with a warning in the log.
+
+    returns : points (n, 3), the report's ``optimization`` section
+    """
+    from meshing.optimize import optimize_mesh
+
+    emit("optimize", message="optimizing")
+
+    def on_iter(k: int, total: int, info: dict) -> None:
+        emit(
+            "optimize",
+            k,
+            total,
+            k / max(total, 1),
+            info.get("min_dihedral"),
+            f"phase {info['phase']}, F {info['F']:.5f}",
+            max_dihedral=info.get("max_dihedral"),
+            inverted=info.get("inverted"),
+            phase=info.get("phase"),
+        )
+
+    before = _fidelity(f, points, tets, faces, h)
+    res = optimize_mesh(
+        points, tets, f, sizing, boundary=boundary, faces=faces, progress=on_iter, cancel=cancel
+    )
+    after = _fidelity(f, res.points, tets, faces, h)
+    st = res.stats
+    problems = []
+    if after["inverted"] > 0:
+        problems.append(f"{after['inverted']} inverted tets")
+    if after["proximity_max_h"] > max(OPT_PROXIMITY_H, before["proximity_max_h"]):
+        problems.append(f"boundary vertex {after['proximity_max_h']:.3g} h off u = 0")
+    if abs(after["volume"] - before["volume"]) > OPT_VOLUME_REL * abs(before["volume"]):
+        problems.append(f"volume {after['volume']:.6g} against {before['volume']:.6g}")
+    accepted = not problems
+    if problems:
+        log.warning("optimization rejected, keeping the input mesh: %s", "; ".join(problems))
+    section = {
+        "accepted": accepted,
+        "rejected": "; ".join(problems) or None,
+        "method": st["method"],
+        "boundary": st["boundary"],
+        "iterations": st["iterations"],
+        "iterations_sharpen": st["iterations_sharpen"],
+        "stop": st["stop"],
+        "time_s": st["time_s"],
+        "dihedral_min_before_deg": st["min_dihedral_before"],
+        "dihedral_max_before_deg": st["max_dihedral_before"],
+        "dihedral_min_after_deg": st["min_dihedral_after"],
+        "dihedral_max_after_deg": st["max_dihedral_after"],
+        "inverted_before": st["inverted_before"],
+        "inverted_after": st["inverted_after"],
+        "F_before": st["F_before"],
+        "F_after": st["F_after"],
+        "vertices": st["vertices"],
+        "fidelity_before": before,
+        "fidelity_after": after,
+    }
+    emit("optimize", local=1.0, min_dihedral=st["min_dihedral_after"], message="optimized")
+    return (res.points if accepted else points), section
 
 
 def generate(
@@ -176,6 +268,12 @@ def generate(
     points, tets = org.points, org.tets
     isb = boundary_face_mask(tets, len(points))
     faces, _ = oriented_boundary_faces(tets, isb)
+
+    optimization = None
+    if job.options.optimize:
+        points, optimization = _optimize(
+            f, sizing, points, tets, faces, job.sizing.h, job.options.boundary, emit, cancel
+        )
     tags = face_tags(f, points, faces)
 
     emit("report", message="measuring quality")
@@ -193,12 +291,16 @@ def generate(
             "iterations": org.iterations,
             "retriangulations": org.retriangulations,
             "converged": org.converged,
+            "stop": org.stop,
+            "refined_vertices": org.refined,
             "eps_hat_halved": org.halved,
             "timings_s": org.timings,
             "sculpt_removed": org.sculpt,
             "last_criteria": org.criteria[-1].__dict__ if org.criteria else None,
         },
     }
+    if optimization is not None:
+        stats["optimize"] = {"time_s": optimization["time_s"]}
     report = quality_report(
         points, tets, faces, f, sizing, h=job.sizing.h, stats=stats, chi_target=chi_target
     )
@@ -206,7 +308,9 @@ def generate(
     rep["stages"]["report"] = {"time_s": time.perf_counter() - t0}
     rep["time_total_s"] = time.perf_counter() - t_start
     rep["seed"] = job.options.seed
-    rep["optimized"] = False
+    rep["optimized"] = optimization is not None and optimization["accepted"]
+    if optimization is not None:
+        rep["optimization"] = optimization
     emit("report", local=1.0, min_dihedral=rep.get("dihedral_min_deg"), message="done")
     return MeshResult(
         points=points,

@@ -3,11 +3,18 @@ slip boundary conditions, untangling and the two solvers."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from meshing import generate
 from meshing import optimize as opt
-from meshing.quality import tet_volumes
+from meshing.compile import compile_domain
+from meshing.errors import MeshingError
+from meshing.quality import dihedral_angles, tet_volumes
+from meshing.sizing import sizing_from_spec
 
 # ---------------------------------------------------------------------------------------------
 # the element functional
@@ -154,3 +161,283 @@ def test_target_sizes_match_the_volume():
     s = opt.target_sizes(points, tets, h)
     np.testing.assert_allclose(opt.UNIT_VOLUME * np.sum(s**3), np.abs(vol6).sum() / 6, rtol=1e-12)
     np.testing.assert_allclose(s / h, s[0] / h[0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("power", [4.0, 16.0])
+def test_powered_energy_derivatives_match_finite_differences(power):
+    """The sharpening phase's ``w phi^p``: gradient and (exact) Hessian against differences."""
+    rng = np.random.default_rng(5)
+    X, s = _random_tets(rng, 100, False)
+    # moderate distortion, so that phi^p stays in a range where differences are accurate
+    S = opt.element_jacobians(X, s)
+    keep = opt.phi_value(S) < 3.0
+    X, s = X[keep], s[keep]
+    assert len(X) > 10
+    E, G, H = opt.element_derivatives(X, s, hessian="exact", power=power)
+    np.testing.assert_allclose(E, opt.element_energy(X, s, power=power), rtol=1e-13)
+    h = 1e-6
+    m = len(X)
+    G_fd = np.zeros((m, 4, 3))
+    H_fd = np.zeros((m, 12, 12))
+    for a in range(4):
+        for i in range(3):
+            Xp, Xm = X.copy(), X.copy()
+            Xp[:, a, i] += h
+            Xm[:, a, i] -= h
+            ep = opt.element_energy(Xp, s, power=power)
+            em = opt.element_energy(Xm, s, power=power)
+            G_fd[:, a, i] = (ep - em) / (2 * h)
+            gp = opt.element_derivatives(Xp, s, hessian="none", power=power)[1]
+            gm = opt.element_derivatives(Xm, s, hessian="none", power=power)[1]
+            H_fd[:, :, 3 * a + i] = ((gp - gm) / (2 * h)).reshape(m, 12)
+    gscale = np.abs(G).reshape(m, -1).max(axis=1)[:, None, None]
+    hscale = np.abs(H).reshape(m, -1).max(axis=1)[:, None, None]
+    np.testing.assert_allclose(G / gscale, G_fd / gscale, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(H / hscale, H_fd / hscale, rtol=0, atol=1e-7)
+    # the projected Hessian stays PSD
+    Hp = opt.element_derivatives(X, s, power=power)[2]
+    assert np.linalg.eigvalsh(Hp).min() >= -1e-9 * np.abs(Hp).max()
+
+
+def test_regular_tet_is_a_stationary_point_with_only_rotations_free():
+    """At S = I the gradient vanishes and the Hessian is PSD with exactly the three rotations
+    (twists) in its null space; any other small change of S raises phi."""
+    S = np.eye(3)[None]
+    _, grad = opt.phi_gradient(S)
+    np.testing.assert_allclose(grad, 0.0, atol=1e-14)
+    lam = np.linalg.eigvalsh(opt.phi_hessian(S)[0])
+    assert np.count_nonzero(np.abs(lam) < 1e-12) == 3
+    assert lam.min() > -1e-12 and np.sort(lam)[3] > 0.1
+    rng = np.random.default_rng(2)
+    D = rng.normal(size=(500, 3, 3)) * 1e-2
+    sym = 0.5 * (D + D.transpose(0, 2, 1))
+    assert np.all(opt.phi_value(np.eye(3) + sym) > 1.0)
+    # and in vertex space: the regular tet of the target size is where a free vertex goes
+    s = 0.7
+    reg = np.array(
+        [[0, 0, 0], [1, 0, 0], [0.5, np.sqrt(3) / 2, 0], [0.5, np.sqrt(3) / 6, np.sqrt(2 / 3)]]
+    )
+    X = (s * reg)[None]
+    _, G, _ = opt.element_derivatives(X, np.array([s]))
+    np.testing.assert_allclose(G, 0.0, atol=1e-13)
+
+
+def test_free_vertex_of_a_symmetric_star_returns_to_the_centre():
+    """Four tets around one interior vertex of a regular tet (boundary fixed): the optimizer
+    brings the displaced interior vertex back to the centroid, the minimum by symmetry."""
+    reg = np.array(
+        [[0, 0, 0], [1, 0, 0], [0.5, np.sqrt(3) / 2, 0], [0.5, np.sqrt(3) / 6, np.sqrt(2 / 3)]]
+    )
+    centre = reg.mean(axis=0)
+    points = np.vstack([reg, centre + [0.08, -0.05, 0.06]])
+    tets = np.array([[4, 1, 2, 3], [0, 4, 2, 3], [0, 1, 4, 3], [0, 1, 2, 4]])
+    assert np.all(tet_volumes(points, tets) > 0)
+    res = opt.optimize_mesh(points, tets, None, 0.6, boundary="fixed", sharpen=False)
+    np.testing.assert_allclose(res.points[:4], reg, atol=0)
+    np.testing.assert_allclose(res.points[4], centre, atol=1e-6)
+    assert res.stats["F_after"] < res.stats["F_before"]
+
+
+# ---------------------------------------------------------------------------------------------
+# optimize_mesh on a real mesh: D2 (cube minus ball) at a coarse h
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+H_COARSE = 0.2
+
+
+def _job(case: str, h: float) -> dict:
+    job = json.loads(next(EXAMPLES.glob(f"{case}_*.json")).read_text())
+    job.setdefault("options", {})
+    job["sizing"]["h"] = h
+    job["options"]["optimize"] = False
+    return job
+
+
+@pytest.fixture(scope="module")
+def d2():
+    """The self-organized, not optimized, D2 mesh at h = 0.2 with its implicit function."""
+    result = generate(_job("D2", H_COARSE))
+    assert result.report["optimized"] is False
+    f = compile_domain(result.job.domain)
+    sizing = sizing_from_spec(result.job.sizing)
+    return result, f, sizing
+
+
+@pytest.fixture(scope="module")
+def d2_slip(d2):
+    result, f, sizing = d2
+    calls = []
+    res = opt.optimize_mesh(
+        result.points,
+        result.tets,
+        f,
+        sizing,
+        faces=result.faces,
+        progress=lambda k, total, info: calls.append((k, total, dict(info))),
+    )
+    return res, calls
+
+
+def _distance_to_u0(f, x):
+    u, g = f.eval(x)
+    return np.abs(u) / np.linalg.norm(g, axis=1)
+
+
+def _d2_constraints(x, tol):
+    """(p, 5) bool: which of the D2 surfaces x lies on (x=+-1, y=+-1, z=+-1, the ball)."""
+    on = [np.isclose(np.abs(x[:, i]), 1.0, atol=tol, rtol=0) for i in range(3)]
+    on.append(np.isclose(np.linalg.norm(x - 1.0, axis=1), 1.2, atol=tol, rtol=0))
+    return np.stack(on, axis=1)
+
+
+def test_slip_keeps_vertices_on_their_surface_edge_and_corner(d2, d2_slip):
+    result, f, _ = d2
+    res, _ = d2_slip
+    h = H_COARSE
+    Z, kind = res.points, res.kind
+    b = np.unique(result.faces)
+    # every boundary vertex ends on u = 0 (projection tolerance 1e-3 M f)
+    assert _distance_to_u0(f, Z[b]).max() < 2e-3 * h
+    face, edge, fixed = (np.flatnonzero(kind == k) for k in (opt.FACE, opt.EDGE, opt.FIXED))
+    assert len(face) > 100 and len(edge) > 30 and len(fixed) >= 4
+    assert set(np.flatnonzero(kind != opt.INTERIOR)) == set(b)
+    # sliding happened: face and edge vertices moved a fair share of h
+    moved = np.linalg.norm(Z - result.points, axis=1) / h
+    assert np.percentile(moved[face], 90) > 0.02 and np.percentile(moved[edge], 90) > 0.02
+    # edge vertices end on two of the surfaces, corners on three, and corners stay where the
+    # classification snapped them
+    on = _d2_constraints(Z, 2e-3 * h).sum(axis=1)
+    assert np.all(on[edge] >= 2)
+    size = opt.F_SCALE * h * np.ones(len(Z))
+    mask = np.zeros(len(Z), dtype=bool)
+    mask[b] = True
+    snapped, cons, _ = opt.classify_boundary(
+        f, result.points, result.tets, result.faces, mask, size
+    )
+    np.testing.assert_array_equal(cons.kind, kind)
+    corners = np.flatnonzero((kind == opt.FIXED) & (cons.nref == 3))
+    assert len(corners) == res.stats["vertices"]["corner"] >= 4
+    assert np.all(on[corners] >= 3)
+    np.testing.assert_array_equal(Z[fixed], snapped[fixed])
+
+
+def test_slip_reaches_a_valid_better_mesh_and_reports_progress(d2, d2_slip):
+    result, _, _ = d2
+    res, calls = d2_slip
+    st = res.stats
+    assert st["inverted_after"] == 0
+    # at this coarse h (5 tets across the cube) the fidelity guards leave some angles out of
+    # the benchmark's 18 / 150 band; the benchmark h is measured by bench/run.py
+    assert st["min_dihedral_after"] > max(st["min_dihedral_before"], 15.0)
+    assert st["max_dihedral_after"] < min(st["max_dihedral_before"], 160.0)
+    assert st["F_after"] < st["F_before"]
+    dih = dihedral_angles(res.points, result.tets)
+    assert dih.min() == pytest.approx(st["min_dihedral_after"])
+    # progress: once per iteration, in order, with the documented fields
+    assert [c[0] for c in calls] == list(range(1, st["iterations"] + 1))
+    assert all(c[1] >= st["iterations"] for c in calls)
+    info = calls[-1][2]
+    assert {"phase", "F", "eps", "min_dihedral", "max_dihedral", "inverted", "tau"} <= set(info)
+    assert info["inverted"] == 0
+    # volume and boundary are kept
+    v0, v1 = (
+        tet_volumes(result.points, result.tets).sum(),
+        tet_volumes(res.points, result.tets).sum(),
+    )
+    assert abs(v1 - v0) / v0 < 0.005
+
+
+def test_fixed_boundary_does_not_move(d2):
+    result, f, sizing = d2
+    res = opt.optimize_mesh(
+        result.points, result.tets, f, sizing, boundary="fixed", faces=result.faces
+    )
+    b = np.unique(result.faces)
+    np.testing.assert_array_equal(res.points[b], result.points[b])
+    assert np.all(res.kind[b] == opt.FIXED)
+    inner = np.setdiff1d(np.arange(len(result.points)), b)
+    assert np.abs(res.points[inner] - result.points[inner]).max() > 1e-3
+    st = res.stats
+    assert st["inverted_after"] == 0 and st["F_after"] < st["F_before"]
+    assert st["min_dihedral_after"] > st["min_dihedral_before"]
+
+
+@pytest.mark.parametrize("method", ["newton", "block"])
+def test_both_solvers_reduce_F_to_a_valid_mesh(d2, method):
+    result, f, sizing = d2
+    res = opt.optimize_mesh(
+        result.points, result.tets, f, sizing, faces=result.faces, method=method, sharpen=False
+    )
+    st = res.stats
+    assert st["method"] == method
+    assert st["inverted_after"] == 0
+    assert st["F_after"] < st["F_before"]
+    assert st["min_dihedral_after"] > max(st["min_dihedral_before"], 10.0)
+    assert st["iterations"] >= 2
+
+
+def test_cancel_raises_canceled(d2):
+    result, f, sizing = d2
+    with pytest.raises(MeshingError) as err:
+        opt.optimize_mesh(result.points, result.tets, f, sizing, cancel=lambda: True)
+    assert err.value.code == "canceled"
+
+
+def _displaced(result, h, seed=1):
+    """Interior vertices moved at random by up to 0.6 h."""
+    rng = np.random.default_rng(seed)
+    inner = np.setdiff1d(np.arange(len(result.points)), np.unique(result.faces))
+    d = rng.normal(size=(len(inner), 3))
+    d *= (0.6 * h * rng.uniform(0.0, 1.0, len(inner)) / np.linalg.norm(d, axis=1))[:, None]
+    points = result.points.copy()
+    points[inner] += d
+    return points
+
+
+def _untangle(result, f, sizing, h, at_least):
+    points = _displaced(result, h)
+    inverted = np.count_nonzero(tet_volumes(points, result.tets) <= 0)
+    assert inverted >= at_least
+    res = opt.optimize_mesh(points, result.tets, f, sizing, faces=result.faces)
+    st = res.stats
+    assert st["inverted_before"] == inverted
+    assert st["eps_schedule"][0] > 0  # the continuation ran
+    assert st["inverted_after"] == 0
+    assert np.all(tet_volumes(res.points, result.tets) > 0)
+    assert st["min_dihedral_after"] >= 15.0
+    return st
+
+
+def test_untangles_randomly_displaced_interior_vertices(d2):
+    result, f, sizing = d2
+    _untangle(result, f, sizing, H_COARSE, at_least=30)
+
+
+@pytest.mark.slow
+def test_untangles_randomly_displaced_interior_vertices_at_benchmark_h():
+    result = generate(_job("D2", 0.12))
+    f = compile_domain(result.job.domain)
+    _untangle(result, f, sizing_from_spec(result.job.sizing), 0.12, at_least=200)
+
+
+def test_pipeline_optimizes_by_default_and_reports_before_after():
+    job = _job("D2", 0.25)
+    del job["options"]["optimize"]
+    events = []
+    result = generate(job, progress=events.append)
+    rep = result.report
+    assert rep["optimized"] is True
+    o = rep["optimization"]
+    assert o["accepted"] and o["rejected"] is None
+    assert o["dihedral_min_after_deg"] > o["dihedral_min_before_deg"]
+    assert rep["dihedral_min_deg"] == pytest.approx(o["dihedral_min_after_deg"])
+    assert o["iterations"] >= 1 and o["time_s"] > 0 and o["method"] == "newton"
+    assert rep["stages"]["optimize"]["time_s"] == o["time_s"]
+    assert rep["n_inverted_tets"] == 0
+    after = o["fidelity_after"]
+    assert after["inverted"] == 0 and after["proximity_max_h"] < 0.05
+    opt_events = [e for e in events if e.stage == "optimize"]
+    assert len(opt_events) >= 3
+    assert all(0.85 <= e.fraction <= 0.95 for e in opt_events)
+    fractions = [e.fraction for e in events]
+    assert fractions == sorted(fractions)
