@@ -136,9 +136,60 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
         "iterations": org.get("iterations"),
         "converged": org.get("converged"),
         "organize_s": org.get("time_s"),
+        **_optimization_figures(rep),
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "report": rep,
     }
+
+
+# Acceptance of issue 3 (variational optimization): min and max dihedral bounds per case.
+ANGLE_TARGETS = {"D6": (10.0, 160.0)}
+ANGLE_DEFAULT = (18.0, 150.0)
+
+
+def _optimization_figures(rep: dict) -> dict:
+    """The optimizer's before/after figures from the report (None when it did not run)."""
+    o = rep.get("optimization") or {}
+    return {
+        "optimized": rep.get("optimized"),
+        "opt_min_before": o.get("dihedral_min_before_deg"),
+        "opt_max_before": o.get("dihedral_max_before_deg"),
+        "opt_iterations": o.get("iterations"),
+        "opt_stop": o.get("stop"),
+        "opt_rejected": o.get("rejected"),
+        "optimize_s": o.get("time_s"),
+    }
+
+
+def optimization_table(rows: list[dict]) -> list[str]:
+    """The section on the variational optimization (issue 3)."""
+    lines = [
+        "",
+        "## Variational optimization (issue 3)",
+        "",
+        "Dihedral angles before and after the optimize stage; its wall time against the",
+        "self-organization's. Targets: min >= 18 and max <= 150 degrees (D6: 10 and 160).",
+        "",
+        "| case | min / max before | min / max after | iterations (stop) | optimize s | "
+        "organize s | angles | time |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if "error" in r or r.get("opt_min_before") is None:
+            lines.append(f"| {r['case']} | not optimized | | | | | | |")
+            continue
+        lo, hi = ANGLE_TARGETS.get(r["case"], ANGLE_DEFAULT)
+        ok = r["dihedral_min_deg"] >= lo and r["dihedral_max_deg"] <= hi
+        fast = (r["optimize_s"] or 0.0) <= (r["organize_s"] or 0.0)
+        lines.append(
+            f"| {r['case']} | {r['opt_min_before']:.1f} / {r['opt_max_before']:.1f} | "
+            f"{r['dihedral_min_deg']:.1f} / {r['dihedral_max_deg']:.1f} | "
+            f"{r['opt_iterations']} ({r['opt_stop']}"
+            f"{', rejected: ' + r['opt_rejected'] if r.get('opt_rejected') else ''}) | "
+            f"{r['optimize_s']:.1f} | {r['organize_s']:.1f} | {'pass' if ok else 'FAIL'} | "
+            f"{'pass' if fast else 'FAIL'} |"
+        )
+    return lines
 
 
 def _passes(row: dict, key: str, op: str, bound) -> bool:
@@ -185,6 +236,7 @@ def write_results(rows: list[dict], out: Path) -> None:
             f"{r['iterations']}"
             f"{'' if r['converged'] else ' (cap)'} |"
         )
+    lines += optimization_table(rows)
     lines += [
         "",
         "## Acceptance of the core mesher (issue 2)",
