@@ -61,7 +61,7 @@ def test_python_client(stack, tmp_path):
 @pytest.mark.slow
 def test_submit_d2_example(stack, tmp_path):
     """The issue's example: D2 (cube minus ball at h = 0.12) through `meshgen submit`."""
-    spec = ROOT / "examples" / "D2_cube_minus_ball.json"
+    spec = ROOT / "examples" / "D2.json"
     out = run_submit(stack, spec, "--wait", "-o", tmp_path / "d2.vtu")
     assert out.returncode == 0, out.stderr
     mesh = meshio.read(tmp_path / "d2.vtu")
