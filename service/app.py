@@ -11,8 +11,11 @@
   /v1/jobs/{id}:cancel``, ``DELETE /v1/jobs/{id}``;
 - ``GET /v1/jobs/{id}/mesh?format=``, ``/report``, ``/surface`` (``ETag``, ``If-None-Match``,
   ``Range``, ``Content-Disposition``);
+- ``GET /v1/jobs/{id}/volume`` (all points and tets, for the web page's clipping plane),
+  ``/description`` (the job description as the service stored it);
 - ``POST /v1/uploads`` (multipart, size-capped);
-- ``/healthz``, ``/readyz``, ``/metrics``.
+- ``/healthz``, ``/readyz``, ``/metrics``;
+- ``/`` the web page (``service/static/index.html``) and ``/static/`` its assets.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import hashlib
+import html
 import io
 import json
 import logging
@@ -30,11 +34,13 @@ import zipfile
 from collections import OrderedDict
 from contextlib import asynccontextmanager
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse
+from fastapi.staticfiles import StaticFiles
 from redis import Redis
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -52,6 +58,8 @@ log = logging.getLogger(__name__)
 OUTPUT_FORMATS = ("vtu", "msh", "mesh", "xdmf", "inp", "ply", "stl")
 UPLOAD_TYPES = ("stl", "obj", "ply", "off", "xyz", "json")
 MAX_WAIT_S = 60
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+"""The web page and its assets (``build/`` is made by ``npm run build`` in ``service/web``)."""
 
 
 # --- body size limit -------------------------------------------------------------------------
@@ -567,6 +575,24 @@ def create_app(
         art = rec.artifact("surface.json")
         return _send(request, rec, [art], f"{rec.id}.surface.json", "application/json")
 
+    @app.get("/v1/jobs/{job_id}/volume", operation_id="getVolume", tags=["results"])
+    def get_volume(request: Request, rec: OwnJob):
+        """All points and tets with each tet's minimum dihedral angle (the web page's clipping
+        plane); jobs with very many tets have none (404)."""
+        _ready(rec)
+        art = rec.artifact("volume.json")
+        if art is None:
+            raise Problem(404, "volume_not_produced", "this job's mesh is too large for /volume")
+        return _send(request, rec, [art], f"{rec.id}.volume.json", "application/json")
+
+    @app.get("/v1/jobs/{job_id}/description", operation_id="getDescription", tags=["jobs"])
+    def get_description(request: Request, rec: OwnJob):
+        """The job description as the service accepted it (defaults filled in): submitting it
+        again reproduces the mesh."""
+        body = json.dumps(rec.spec, indent=1).encode()
+        headers = {"Content-Disposition": f'attachment; filename="{rec.id}.job.json"'}
+        return Response(body, media_type="application/json", headers=headers)
+
     # --- uploads -----------------------------------------------------------------------------
 
     @app.post("/v1/uploads", status_code=201, operation_id="createUpload", tags=["uploads"])
@@ -678,6 +704,25 @@ def create_app(
         return PlainTextResponse(
             "\n".join(lines) + "\n", media_type="text/plain; version=0.0.4; charset=utf-8"
         )
+
+    # --- the web page ------------------------------------------------------------------------
+
+    @app.get("/", include_in_schema=False, response_class=HTMLResponse)
+    def page() -> HTMLResponse:
+        """The single-page front end, with the settings it needs in a meta tag."""
+        config = {
+            "max_upload_bytes": settings.max_upload_bytes,
+            "max_body_bytes": settings.max_body_bytes,
+            "keys_required": not keyring.open_mode,
+            "formats": list(OUTPUT_FORMATS),
+            "upload_types": list(UPLOAD_TYPES),
+            "built": (STATIC_DIR / "build" / "app.js").is_file(),
+        }
+        text = (STATIC_DIR / "index.html").read_text(encoding="utf-8")
+        text = text.replace("{{config}}", html.escape(json.dumps(config), quote=True))
+        return HTMLResponse(text, headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR, check_dir=False), name="static")
 
     _install_openapi(app)
     return app

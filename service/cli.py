@@ -54,7 +54,8 @@ def serve(host: str, port: int, workers: int | None) -> None:
 
     With MESHGEN_REDIS_URL unset, an embedded Redis is started with its files in the data
     directory (append-only on). Without API keys the service only listens on loopback and
-    serves one local tenant.
+    serves one local tenant. The web page is at /; in a source checkout its scripts are built
+    first when npm is installed.
     """
     import uvicorn
 
@@ -73,6 +74,9 @@ def serve(host: str, port: int, workers: int | None) -> None:
             "`meshgen keys create --tenant NAME` or listen on 127.0.0.1"
         )
     _log_setup()
+    from service.webbuild import ensure_built
+
+    ensure_built()  # a source checkout with npm serves a current web page
     embedded = None
     if not settings.redis_url:
         embedded = EmbeddedRedis(settings.data_dir / "redis").start()

@@ -41,7 +41,10 @@ from worker.records import Records
 from worker.settings import Settings
 from worker.store import DirectoryStore, ResultStore
 
-__all__ = ["configure", "current_settings", "run_job", "surface_document"]
+__all__ = ["configure", "current_settings", "run_job", "surface_document", "volume_document"]
+
+VOLUME_MAX_TETS = 500_000
+"""Jobs with more tets get no ``volume.json`` (the web page then offers no clipping plane)."""
 
 log = logging.getLogger(__name__)
 
@@ -192,6 +195,22 @@ def surface_document(result: Any) -> dict[str, Any]:
     }
 
 
+def volume_document(result: Any) -> dict[str, Any]:
+    """All points and tets for the web page's clipping plane: flat ``positions`` (3 per point),
+    ``tets`` (4 per tet, positively oriented) and the minimum dihedral angle of each tet."""
+    from meshing.quality import dihedral_angles
+
+    points = np.asarray(result.points, dtype=np.float64)
+    tets = np.asarray(result.tets, dtype=np.int64).reshape(-1, 4)
+    mins = dihedral_angles(points, tets).min(axis=1) if len(tets) else np.zeros(0)
+    return {
+        "version": 1,
+        "positions": np.round(points, 7).reshape(-1).tolist(),
+        "tets": tets.reshape(-1).tolist(),
+        "tet_min_dihedral_deg": np.round(mins, 2).tolist(),
+    }
+
+
 def _store_outputs(
     store: ResultStore, scratch: Path, tenant: str, job_id: str, attempt: str, result: Any
 ) -> list[dict[str, Any]]:
@@ -209,6 +228,10 @@ def _store_outputs(
     surface = json.dumps(surface_document(result), separators=(",", ":")).encode()
     art = store.put_bytes(tenant, job_id, attempt, "surface.json", surface, "application/json")
     artifacts.append({**art.to_dict(), "format": "surface"})
+    if len(result.tets) <= VOLUME_MAX_TETS:
+        volume = json.dumps(volume_document(result), separators=(",", ":")).encode()
+        art = store.put_bytes(tenant, job_id, attempt, "volume.json", volume, "application/json")
+        artifacts.append({**art.to_dict(), "format": "volume"})
     return artifacts
 
 

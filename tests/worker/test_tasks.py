@@ -35,7 +35,7 @@ def test_every_format_report_and_surface(queue, settings, redis_client, sample_j
     assert rec.state == "succeeded" and rec.error is None
     assert rec.progress["stage"] == "done" and rec.progress["fraction"] == 1.0
     by_format = {a["format"] for a in rec.artifacts}
-    assert by_format == set(ALL) | {"report", "surface"}
+    assert by_format == set(ALL) | {"report", "surface", "volume"}
     store = DirectoryStore(settings.results_dir)
     vtu = next(a for a in rec.artifacts if a["format"] == "vtu")
     mesh = meshio.read(store.local_path(vtu["key"]))
@@ -49,6 +49,10 @@ def test_every_format_report_and_surface(queue, settings, redis_client, sample_j
     assert all(v is not None for v in surface["quality"]["tet_min_dihedral_deg"])
     report = json.loads(store.local_path(rec.artifact("report.json")["key"]).read_bytes())
     assert report["dihedral_min_deg"] > 0
+    volume = json.loads(store.local_path(rec.artifact("volume.json")["key"]).read_bytes())
+    assert len(volume["tets"]) == 4 * report["n_tets"] == 4 * len(volume["tet_min_dihedral_deg"])
+    assert len(volume["positions"]) == 3 * report["n_vertices"]
+    assert min(volume["tet_min_dihedral_deg"]) >= round(report["dihedral_min_deg"], 2) - 0.01
     assert all(f.startswith("a1/") for f in files(settings, "acme", rec.id))
     assert not list(settings.results_dir.rglob(".*"))  # no temp files left
 
