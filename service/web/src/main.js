@@ -173,6 +173,7 @@ async function validateNow() {
   } catch (e) {
     showErrors({ message: "not valid JSON", errors: [{ path: "$", message: e.message }] });
     est.textContent = "";
+    est.className = "estimate";
     return false;
   }
   if (doc === null) return false;
@@ -187,6 +188,7 @@ async function validateNow() {
   } catch (err) {
     if (seq !== state.validateSeq) return false;
     est.textContent = "";
+    est.className = "estimate";
     if (err.status === 401) keyNeeded(err);
     showErrors(err);
     return false;
