@@ -246,7 +246,10 @@ H_COARSE = 0.2
 
 
 def _job(case: str, h: float) -> dict:
-    job = json.loads(next(EXAMPLES.glob(f"{case}_*.json")).read_text())
+    path = EXAMPLES / f"{case}.json"
+    if not path.exists():
+        path = next(EXAMPLES.glob(f"{case}_*.json"))
+    job = json.loads(path.read_text())
     job.setdefault("options", {})
     job["sizing"]["h"] = h
     job["options"]["optimize"] = False
