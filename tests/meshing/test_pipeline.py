@@ -15,7 +15,7 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def coarse(name: str, h: float) -> dict:
-    path = next(EXAMPLES.glob(f"{name}_*.json"))
+    path = EXAMPLES / f"{name}.json"
     job = json.loads(path.read_text())
     job["sizing"]["h"] = h
     return job
