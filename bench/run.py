@@ -91,7 +91,6 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
 
     from meshing import generate
     from meshing.compile import compile_domain
-    from meshing.quality import feature_recovery, surface_check, surface_distance
 
     job = json.loads((bench_dir / f"{case}.json").read_text())
     t0 = time.perf_counter()
@@ -100,14 +99,11 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
     rep = result.report
     h = result.job.sizing.h
     f = compile_domain(result.job.domain)
-    bverts = np.unique(result.faces)
-    u, g = f.eval(result.points[bverts])
-    vprox = float((np.abs(u) / np.linalg.norm(g, axis=1)).max() / h)
     feats = np.load(bench_dir / "features" / f"{case}.npy").astype(np.float64)
-    fr = feature_recovery(result.points, result.faces, feats, h, implicit=f)
-    sd = surface_distance(result.points, result.faces, f, h)
-    sc = surface_check(result.faces, len(result.points))
-    vol_err = 100.0 * (rep["volume"] - ref["volume"]) / ref["volume"]
+    after = referee(result.points, result.tets, result.faces, f, feats, h, ref)
+    before = after
+    if result.organized_points is not None and result.organized_points is not result.points:
+        before = referee(result.organized_points, result.tets, result.faces, f, feats, h, ref)
     org = rep["stages"].get("organize", {})
     return {
         "case": case,
@@ -119,22 +115,14 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
         "dihedral_max_deg": rep["dihedral_max_deg"],
         "n_slivers_10": rep["n_tets_min_dihedral_below_10"],
         "n_inverted_tets": rep["n_inverted_tets"],
-        "closed_manifold": bool(sc["closed"] and sc["manifold"]),
-        "boundary_euler": sc["euler"],
-        "euler_expected": ref["euler"],
-        "euler_ok": sc["euler"] == ref["euler"],
-        "vertex_proximity_h": vprox,
+        **after,
         "proximity_max_h": rep["proximity_max_h"],
-        "two_sided_h": sd["two_sided_max"],
-        "volume": rep["volume"],
         "volume_exact": ref["volume"],
-        "volume_error_pct": vol_err,
-        "volume_error_pct_abs": abs(vol_err),
-        "recovered_pct": 100.0 * fr["recovered"],
-        "spurious_pct": 100.0 * fr["spurious_length_share"],
-        "excused_pct": 100.0 * fr["excused_length"] / max(fr["sharp_length"], 1e-300),
+        "before": before,
         "iterations": org.get("iterations"),
         "converged": org.get("converged"),
+        "stop": org.get("stop"),
+        "refined": org.get("refined_vertices"),
         "organize_s": org.get("time_s"),
         **_optimization_figures(rep),
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -145,6 +133,37 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
 # Acceptance of issue 3 (variational optimization): min and max dihedral bounds per case.
 ANGLE_TARGETS = {"D6": (10.0, 160.0)}
 ANGLE_DEFAULT = (18.0, 150.0)
+
+
+def referee(points, tets, faces, f, feats, h: float, ref: dict) -> dict:
+    """The referee figures of one mesh against the true surface and the reference data."""
+    import numpy as np
+
+    from meshing.quality import feature_recovery, surface_check, surface_distance, tet_volumes
+
+    bverts = np.unique(faces)
+    u, g = f.eval(points[bverts])
+    vol = tet_volumes(points, tets)
+    fr = feature_recovery(points, faces, feats, h, implicit=f)
+    sd = surface_distance(points, faces, f, h)
+    sc = surface_check(faces, len(points))
+    volume = float(vol.sum())
+    vol_err = 100.0 * (volume - ref["volume"]) / ref["volume"]
+    return {
+        "n_inverted_tets": int(np.count_nonzero(vol <= 0)),
+        "closed_manifold": bool(sc["closed"] and sc["manifold"]),
+        "boundary_euler": sc["euler"],
+        "euler_expected": ref["euler"],
+        "euler_ok": sc["euler"] == ref["euler"],
+        "vertex_proximity_h": float((np.abs(u) / np.linalg.norm(g, axis=1)).max() / h),
+        "two_sided_h": sd["two_sided_max"],
+        "volume": volume,
+        "volume_error_pct": vol_err,
+        "volume_error_pct_abs": abs(vol_err),
+        "recovered_pct": 100.0 * fr["recovered"],
+        "spurious_pct": 100.0 * fr["spurious_length_share"],
+        "excused_pct": 100.0 * fr["excused_length"] / max(fr["sharp_length"], 1e-300),
+    }
 
 
 def _optimization_figures(rep: dict) -> dict:
@@ -192,6 +211,27 @@ def optimization_table(rows: list[dict]) -> list[str]:
     return lines
 
 
+FIDELITY = [
+    ("inverted tets", "n_inverted_tets", "==", 0),
+    ("boundary vertices to u=0 (h)", "vertex_proximity_h", "<=", 0.05),
+    ("sharp-edge recovery (%) >= before", "recovered_pct", ">=", "before"),
+    ("sharp-edge recovery (%) >= 90", "recovered_pct", ">=", 90.0),
+    ("volume error (%)", "volume_error_pct_abs", "<=", 0.5),
+]
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool) or v is None:
+        return {True: "yes", False: "no", None: "-"}[v]
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def _mark(row: dict, key: str, op: str, bound) -> str:
+    return "pass" if _passes(row, key, op, bound) else "**FAIL**"
+
+
 def _passes(row: dict, key: str, op: str, bound) -> bool:
     v = row.get(key)
     if v is None:
@@ -206,7 +246,7 @@ def write_results(rows: list[dict], out: Path) -> None:
         f"Written by `python bench/run.py` on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC.",
         f"Machine: {machine()}.",
         "",
-        "Self-organization only (before variational optimization). Referee: sharp-edge points",
+        "The final meshes (default options, so optimized). Referee: sharp-edge points",
         "of `shared/bench/features` within 0.1 h of a sharp mesh edge (faces meeting at more",
         "than 30 degrees), two-sided distance to the true surface, volume against the exact",
         "volume. Sharp mesh edges far from the true edges are spurious unless the true surface",
@@ -234,7 +274,7 @@ def write_results(rows: list[dict], out: Path) -> None:
             f"{r['two_sided_h']:.3f} | {r['volume_error_pct']:+.3f} | "
             f"{r['recovered_pct']:.1f} | {r['spurious_pct']:.2f} ({r.get('excused_pct', 0):.1f}) | "
             f"{r['iterations']}"
-            f"{'' if r['converged'] else ' (cap)'} |"
+            f" ({r.get('stop') or ('criteria' if r['converged'] else 'cap')}) |"
         )
     lines += optimization_table(rows)
     lines += [
@@ -248,7 +288,27 @@ def write_results(rows: list[dict], out: Path) -> None:
         if "error" in r:
             lines.append(f"| {r['case']} | " + " | ".join("error" for _ in CHECKS) + " |")
             continue
-        cells = ["pass" if _passes(r, k, op, b) else "FAIL" for _, k, op, b in CHECKS]
+        b4 = r.get("before", r)
+        cells = [f"{_fmt(b4.get(k))} {_mark(b4, k, op, b)}" for _, k, op, b in CHECKS]
+        lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Figures of the self-organized mesh, before the optimize stage (same tets).",
+        "",
+        "## Fidelity after optimization (issue 3)",
+        "",
+        "| case | " + " | ".join(c[0] for c in FIDELITY) + " |",
+        "|---|" + "---|" * len(FIDELITY),
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['case']} | " + " | ".join("error" for _ in FIDELITY) + " |")
+            continue
+        b4 = r.get("before", r)
+        cells = []
+        for _, k, op, b in FIDELITY:
+            bound = b4.get(k) if b == "before" else b
+            cells.append(f"{_fmt(r.get(k))} {_mark(r, k, op, bound)}")
         lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
     lines += [
         "",
@@ -256,7 +316,14 @@ def write_results(rows: list[dict], out: Path) -> None:
         "case. Detailed reports: `bench/results.json`.",
         "",
     ]
-    out.write_text("\n".join(lines))
+    text = "\n".join(lines)
+    if out.exists():
+        # keep the sections other benchmarks own (bench/load.py writes between its markers)
+        old = out.read_text()
+        i, j = old.find("<!-- load:start -->"), old.find("<!-- load:end -->")
+        if 0 <= i < j:
+            text += "\n\n## Job service load run\n\n" + old[i : j + len("<!-- load:end -->")] + "\n"
+    out.write_text(text)
 
 
 README_START = "<!-- bench:start -->"

@@ -70,12 +70,29 @@ class OrganizeParams:
     """Boundary vertices of the result lie within final_tol * M f of u = 0."""
     final_drop: float = 0.5
     """Vertices exposed deeper than this (units of M f) at the end are dropped, not projected."""
+    refine: bool = True
+    """When the loop would stop, add vertices where the true surface is farther than
+    refine_tol * M f from the boundary (cut-off edges and corners, chords of narrow holes)
+    and go on for relax_iterations more iterations (once)."""
+    refine_tol: float = 0.08
+    relax_iterations: int = 20
     max_iterations: int = 200
     check_every: int = 10
     check_below_fmax: float = 0.3
     sliver_angle: float = 10.0
     sliver_share: float = 0.01
     needle_radius_edge: float = 3.0
+    proximity_share: float = 0.0
+    """(b) holds when at most this share of the boundary vertices fails (5); 0 as in the paper
+    (measured: tolerating 0.2 % of the faces in (c) stops D4 at 43 instead of 69 iterations,
+    and the optimizer then reaches 15 instead of 23 degrees)."""
+    normal_share: float = 0.0
+    """(c) holds when at most this share of the boundary faces fails (6)."""
+    needle_share: float = 0.0
+    """(d) tolerates needles up to this share of the tets."""
+    patience: int = 50
+    """Stop when (a) holds and the failure count of (b)-(d) has not reached a new minimum in
+    this many iterations (the connectivity oscillates; the paper notes no equilibrium)."""
 
 
 @dataclass
@@ -86,7 +103,9 @@ class Criteria:
     chi: int
     chi_ok: bool
     proximity_fail: int
+    proximity_ok: bool
     normal_fail: int
+    normal_ok: bool
     slivers: int
     needles: int
     inverted: int
@@ -96,9 +115,12 @@ class Criteria:
 
     @property
     def ok(self) -> bool:
-        return (
-            self.chi_ok and self.proximity_fail == 0 and self.normal_fail == 0 and self.slivers_ok
-        )
+        return self.chi_ok and self.proximity_ok and self.normal_ok and self.slivers_ok
+
+    @property
+    def failures(self) -> int:
+        """How many vertices, faces and tets fail (b)-(d): the stagnation test's score."""
+        return self.proximity_fail + self.normal_fail + self.slivers + self.needles
 
 
 @dataclass
@@ -111,6 +133,8 @@ class Organized:
     converged: bool
     halved: bool
     retriangulations: int
+    stop: str = "max_iterations"
+    refined: int = 0
     criteria: list[Criteria] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     sculpt: dict[str, int] = field(default_factory=dict)
@@ -221,6 +245,9 @@ def organize(
     eps_hat = params.eps_hat
     halved = False
     converged = False
+    stop = "max_iterations"
+    best_failures, best_at, P_best = None, 0, None
+    refined, relax_until, relax_verdict, relax_best = 0, None, None, None
     criteria: list[Criteria] = []
     sstats = SculptStats()
     P_tri: FloatArray | None = None
@@ -234,7 +261,9 @@ def organize(
             raise MeshingError("the job was canceled", code="canceled")
         uv, gv = f.eval(P)
         sv = size(P)
-        check_now = k % params.check_every == 0 or fmax < params.check_below_fmax
+        check_now = (
+            k % params.check_every == 0 or fmax < params.check_below_fmax or relax_until is not None
+        )
         need = P_tri is None or check_now
         if not need:
             moved = np.sqrt(np.einsum("ij,ij->i", P - P_tri, P - P_tri)) / sv
@@ -263,12 +292,50 @@ def organize(
                 criteria.append(crit)
                 min_dih = crit.min_dihedral
                 timings["criteria"] += time.perf_counter() - t0
-                if crit.ok:
+                verdict = None
+                if relax_until is not None:
+                    # settling in after refinement: remember the state that fails the least
+                    if crit.chi_ok and (relax_best is None or crit.failures < relax_best[0]):
+                        relax_best = (crit.failures, P.copy())
+                elif crit.ok:
                     if halved:
-                        converged = True
+                        verdict = "criteria"
+                    else:
+                        eps_hat *= 0.5
+                        halved = True
+                        best_failures = None  # the halved tolerance starts a new count
+                if verdict is None and relax_until is None:
+                    if crit.chi_ok and (best_failures is None or crit.failures < best_failures):
+                        best_failures, best_at, P_best = crit.failures, k, P.copy()
+                    elif crit.chi_ok and k - best_at >= params.patience:
+                        verdict = "stagnation"
+                if verdict is not None and relax_until is None:
+                    if verdict == "stagnation":
+                        P = P_best  # go on from the positions that failed the least
+                    new = np.zeros((0, 3))
+                    if params.refine:
+                        new = _surface_refinement(P, f, size, eps_hat, sizing, params, sstats)
+                    if len(new) == 0:
+                        converged, stop = verdict == "criteria", verdict
                         break
-                    eps_hat *= 0.5
-                    halved = True
+                    # vertices where the surface is still missed; let them settle in
+                    P = np.concatenate([P, new])
+                    refined += len(new)
+                    P_tri = None
+                    relax_until, relax_verdict = k + params.relax_iterations, verdict
+                    log.info("added %d vertices where the boundary misses the surface", len(new))
+                    if progress is not None:
+                        progress(
+                            k + 1,
+                            params.max_iterations,
+                            _progress_stats(P, T, fmax, min_dih, eps_hat),
+                        )
+                    continue
+        if relax_until is not None and k >= relax_until:
+            converged, stop = relax_verdict == "criteria", relax_verdict
+            if relax_best is not None:
+                P = relax_best[1]
+            break
 
         t0 = time.perf_counter()
         bmask = np.zeros(len(P), dtype=bool)
@@ -306,17 +373,10 @@ def organize(
         timings["project"] += time.perf_counter() - t0
 
         if progress is not None:
-            progress(
-                k + 1,
-                params.max_iterations,
-                {
-                    "vertices": len(P),
-                    "tets": len(T),
-                    "fmax": fmax,
-                    "min_dihedral": min_dih,
-                    "eps_hat": eps_hat,
-                },
-            )
+            progress(k + 1, params.max_iterations, _progress_stats(P, T, fmax, min_dih, eps_hat))
+
+    if stop == "max_iterations" and relax_until is None and P_best is not None:
+        P = P_best  # the cap: go on from the positions that failed the least
 
     # Final state: a fresh triangulation of the last positions. Vertices that it exposes
     # off the surface are projected onto it (or, when deeper than FINAL_DROP M f, dropped),
@@ -359,6 +419,8 @@ def organize(
         converged=converged,
         halved=halved,
         retriangulations=n_tri,
+        stop=stop,
+        refined=refined,
         criteria=criteria,
         timings=timings,
         sculpt={
@@ -370,6 +432,128 @@ def organize(
             "passes": sstats.passes,
         },
     )
+
+
+def crease_points(
+    f, x: FloatArray, size: FloatArray, iters: int = 12
+) -> tuple[FloatArray, IntArray]:
+    """Points where two or three pieces of u meet (a sharp edge or corner), near ``x``.
+
+    Gauss-Newton on the active pieces: ``dx = -J^+ u_act`` with ``J`` the gradients of the
+    pieces active within ``0.6 M f`` (up to three, nearly parallel ones dropped by the
+    pseudo-inverse's cut-off), repeated ``iters`` times. A point converges when every active
+    piece vanishes within ``1e-3 M f``, at least two independent pieces are active, and it
+    moved less than ``M f``.
+
+    x : (j, 3); size : (j,) M f; returns : points (j, 3), converged (j,) bool
+    """
+    x0 = x.copy()
+    delta = 0.6 * float(np.median(size)) if len(size) else 0.0
+    rank = np.zeros(len(x), dtype=np.int64)
+    for _ in range(iters):
+        ev = f.eval_active(x, delta)
+        ok = ev.act_leaf >= 0
+        r = np.where(ok, ev.act_u, 0.0)  # (j, K)
+        J = np.where(ok[:, :, None], ev.act_g, 0.0)  # (j, K, 3)
+        U, sig, Vt = np.linalg.svd(J, full_matrices=False)  # (j,K,K'), (j,K'), (j,K',3)
+        keep = sig > 0.3 * sig[:, :1]
+        rank = keep.sum(axis=1)
+        inv = np.where(keep, 1.0 / np.where(keep, sig, 1.0), 0.0)
+        coef = np.einsum("jka,jk->ja", U, r) * inv  # (j, K')
+        x = x - np.einsum("ja,jai->ji", coef, Vt)
+    ev = f.eval_active(x, delta)
+    ok = ev.act_leaf >= 0
+    resid = np.where(ok, np.abs(ev.act_u), 0.0).max(axis=1)
+    moved = np.sqrt(np.einsum("ij,ij->i", x - x0, x - x0))
+    good = (rank >= 2) & (resid <= 1e-3 * size) & (np.abs(ev.u) <= 1e-3 * size) & (moved < size)
+    return x, good
+
+
+def _progress_stats(P, T, fmax, min_dih, eps_hat) -> dict:
+    return {
+        "vertices": len(P),
+        "tets": len(T),
+        "fmax": fmax,
+        "min_dihedral": min_dih,
+        "eps_hat": eps_hat,
+    }
+
+
+def _surface_refinement(P, f, size, eps_hat, sizing, params, sstats) -> FloatArray:
+    """The refinement points of :func:`_refinement_points` on a fresh triangulation of P."""
+    uv, gv = f.eval(P)
+    T = sculpt(
+        P,
+        delaunay(P, min_volume=1e-12 * sizing.h_min**3),
+        f,
+        size,
+        eps_hat,
+        uv,
+        gv,
+        size(P),
+        sstats,
+    )
+    faces, _ = oriented_boundary_faces(T, boundary_face_mask(T, len(P)))
+    return _refinement_points(P, faces, f, size, params.refine_tol)
+
+
+def _refinement_points(
+    P: FloatArray,
+    faces: IntArray,
+    f,
+    size: Callable[[FloatArray], FloatArray],
+    tol: float,
+) -> FloatArray:
+    """New surface vertices where the true surface is still far from the boundary mesh.
+
+    Candidates are points of the true surface under the boundary: the crease point (sharp
+    edge or corner, :func:`crease_points`) near each face centroid, and ``V(x)`` for face
+    centroids and boundary-edge midpoints ``x`` off the surface by more than ``tol / 2 M f``.
+    A candidate farther than ``tol * M f`` from every boundary triangle marks a cut-off edge,
+    a missing corner or the chord of a hole under two h wide. Crease points come first, then
+    the others farthest first; one closer than ``M f / 2`` to a candidate already taken, or
+    than ``M f / 4`` to a vertex, is skipped.
+
+    P : (n, 3); faces : (k, 3) outward boundary triangles; returns : (j, 3)
+    """
+    from scipy.spatial import cKDTree
+
+    from meshing.quality import _distance_to_triangles
+
+    cen = P[faces].mean(axis=1)
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    e = np.unique(e, axis=0)
+    x0 = np.concatenate([cen, 0.5 * (P[e[:, 0]] + P[e[:, 1]])])
+    u0, g0 = f.eval(x0)
+    s0 = size(x0)
+    gn = np.maximum(np.sqrt(np.einsum("ij,ij->i", g0, g0)), 1e-300)
+    off = np.flatnonzero(np.abs(u0) / gn / s0 > 0.5 * tol)
+    xc, good = crease_points(f, cen, s0[: len(faces)])
+    xv, okv = project(f, x0[off], s0[off])
+    x = np.concatenate([xc[good], xv[okv]])
+    s = np.concatenate([s0[: len(faces)][good], s0[off][okv]])
+    first = np.concatenate([np.ones(int(good.sum()), bool), np.zeros(int(okv.sum()), bool)])
+    if len(x) == 0:
+        return np.zeros((0, 3))
+    d_mesh = _distance_to_triangles(x, P, faces, k=4) / s
+    far = d_mesh > tol
+    x, s, first, d_mesh = x[far], s[far], first[far], d_mesh[far]
+    if len(x) == 0:
+        return np.zeros((0, 3))
+    d_vert, _ = cKDTree(P).query(x, k=1)
+    keep = d_vert > 0.25 * s
+    x, s, first, d_mesh = x[keep], s[keep], first[keep], d_mesh[keep]
+    order = np.lexsort((-d_mesh, ~first))
+    x, s = x[order], s[order]
+    taken: list[int] = []
+    tree = cKDTree(x)
+    blocked = np.zeros(len(x), dtype=bool)
+    for i in range(len(x)):
+        if blocked[i]:
+            continue
+        taken.append(i)
+        blocked[tree.query_ball_point(x[i], 0.5 * s[i])] = True
+    return x[taken]
 
 
 def _criteria(k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target) -> Criteria:
@@ -396,12 +580,14 @@ def _criteria(k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target) -> Cri
         chi=chi,
         chi_ok=chi_target is None or chi == chi_target,
         proximity_fail=prox_fail,
+        proximity_ok=prox_fail <= params.proximity_share * len(bverts),
         normal_fail=normal_fail,
+        normal_ok=normal_fail <= params.normal_share * len(faces),
         slivers=n_sliver,
         needles=needles,
         inverted=inverted,
         slivers_ok=n_sliver <= max(1, params.sliver_share * len(T))
-        and needles == 0
+        and needles <= params.needle_share * len(T)
         and inverted == 0,
         min_dihedral=float(dmin.min()),
         max_dihedral=float(dmax.max()),

@@ -51,6 +51,8 @@ class MeshResult:
     tag_names: dict[int, str]
     report: dict[str, Any]
     job: MeshJob
+    organized_points: FloatArray | None = None
+    """The vertices as the self-organization left them (same tets), before the optimize stage."""
 
     @property
     def n_vertices(self) -> int:
@@ -291,8 +293,8 @@ def generate(
             "iterations": org.iterations,
             "retriangulations": org.retriangulations,
             "converged": org.converged,
-            "stop": getattr(org, "stop", None),
-            "refined_vertices": getattr(org, "refined", None),
+            "stop": org.stop,
+            "refined_vertices": org.refined,
             "eps_hat_halved": org.halved,
             "timings_s": org.timings,
             "sculpt_removed": org.sculpt,
@@ -321,4 +323,5 @@ def generate(
         tag_names=dict(f.tag_names),
         report=rep,
         job=job,
+        organized_points=org.points,
     )

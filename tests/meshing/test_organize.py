@@ -1,0 +1,82 @@
+"""Pieces of the self-organization loop: termination bookkeeping and surface refinement."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from meshing.implicit.primitives import Sphere
+from meshing.organize import Criteria, OrganizeParams, _refinement_points, crease_points
+
+
+def icosahedron() -> np.ndarray:
+    g = (1 + 5**0.5) / 2
+    v = []
+    for a in (-1, 1):
+        for b in (-g, g):
+            v += [[0, a, b], [a, b, 0], [b, 0, a]]
+    v = np.array(v, dtype=float)
+    return v / np.linalg.norm(v, axis=1)[:, None]
+
+
+def test_refinement_adds_surface_vertices_under_deep_faces_only():
+    sphere = Sphere([0, 0, 0], 1.0)
+    p = icosahedron()
+    faces = ConvexHull(p).simplices
+    # every face centroid lies 0.205 inside the unit sphere: with M f = 1, all 20 are deep
+    new = _refinement_points(p, faces, sphere, lambda x: np.ones(len(x)), 0.08)
+    assert len(new) == 20
+    np.testing.assert_allclose(np.linalg.norm(new, axis=1), 1.0, atol=1e-3)
+    # each new vertex sits over its own face (the dual dodecahedron), far from the old ones
+    d = np.linalg.norm(new[:, None] - p[None], axis=2).min(axis=1)
+    assert d.min() > 0.25
+    # with a tolerance above the depth, nothing is added
+    assert len(_refinement_points(p, faces, sphere, lambda x: np.ones(len(x)), 0.25)) == 0
+    # candidates closer than M f / 2 to one already taken are skipped: with M f = 3, one
+    # point blocks everything within 1.5, and the vertices themselves are too close
+    few = _refinement_points(p, faces, sphere, lambda x: np.full(len(x), 3.0), 0.01)
+    assert len(few) == 0
+
+
+def test_criteria_verdict_and_failure_count():
+    assert OrganizeParams().normal_share == 0.0  # (c) at every face, as in the paper
+    base = dict(
+        iteration=10,
+        chi=1,
+        chi_ok=True,
+        proximity_fail=0,
+        proximity_ok=True,
+        normal_fail=3,
+        normal_ok=True,
+        slivers=4,
+        needles=0,
+        inverted=0,
+        slivers_ok=True,
+        min_dihedral=3.0,
+        max_dihedral=170.0,
+    )
+    c = Criteria(**base)
+    assert c.ok and c.failures == 7
+    assert not Criteria(**{**base, "chi_ok": False}).ok
+    assert not Criteria(**{**base, "normal_ok": False}).ok
+
+
+def test_crease_points_find_box_edges_and_corners():
+    from meshing.implicit.primitives import Box
+
+    box = Box([0, 0, 0], [2, 2, 2])
+    rng = np.random.default_rng(3)
+    # near the edge x = y = 1: land on it (z kept within the face), two pieces active
+    x = np.column_stack([1 - 0.2 * rng.random(50), 1 - 0.2 * rng.random(50), rng.random(50) - 0.5])
+    y, ok = crease_points(box, x, np.full(50, 0.5))
+    assert ok.all()
+    np.testing.assert_allclose(y[:, :2], 1.0, atol=1e-6)
+    # near the corner (1, 1, 1): land on it, three pieces
+    xc = 1 - 0.15 * rng.random((20, 3))
+    yc, ok = crease_points(box, xc, np.full(20, 0.5))
+    assert ok.all()
+    np.testing.assert_allclose(yc, 1.0, atol=1e-6)
+    # in the middle of a face there is no crease to find
+    xf = np.column_stack([1 - 0.05 * rng.random(10), 0.2 * rng.random(10), 0.2 * rng.random(10)])
+    _, ok = crease_points(box, xf, np.full(10, 0.5))
+    assert not ok.any()
