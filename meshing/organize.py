@@ -76,6 +76,11 @@ class OrganizeParams:
     and go on for relax_iterations more iterations (once)."""
     refine_tol: float = 0.08
     relax_iterations: int = 20
+    merge_tol: float = 0.15
+    """Final rounds: of two vertices closer than merge_tol * M f (pulled into one corner),
+    one is dropped."""
+    crease_merge_tol: float = 0.35
+    """... and of two vertices on sharp edges or corners closer than this (units of M f)."""
     max_iterations: int = 200
     check_every: int = 10
     check_below_fmax: float = 0.3
@@ -135,6 +140,7 @@ class Organized:
     retriangulations: int
     stop: str = "max_iterations"
     refined: int = 0
+    snapped: int = 0
     criteria: list[Criteria] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     sculpt: dict[str, int] = field(default_factory=dict)
@@ -247,7 +253,7 @@ def organize(
     converged = False
     stop = "max_iterations"
     best_failures, best_at, P_best = None, 0, None
-    refined, relax_until, relax_verdict, relax_best = 0, None, None, None
+    refined, snapped, relax_until, relax_verdict, relax_best = 0, 0, None, None, None
     criteria: list[Criteria] = []
     sstats = SculptStats()
     P_tri: FloatArray | None = None
@@ -312,18 +318,28 @@ def organize(
                 if verdict is not None and relax_until is None:
                     if verdict == "stagnation":
                         P = P_best  # go on from the positions that failed the least
-                    new = np.zeros((0, 3))
+                    new, snap_idx = np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
                     if params.refine:
-                        new = _surface_refinement(P, f, size, eps_hat, sizing, params, sstats)
-                    if len(new) == 0:
+                        new, snap_idx, snap_x = _surface_refinement(
+                            P, f, size, eps_hat, sizing, params, sstats
+                        )
+                    if len(new) == 0 and len(snap_idx) == 0:
                         converged, stop = verdict == "criteria", verdict
                         break
                     # vertices where the surface is still missed; let them settle in
+                    P = P.copy()
+                    P[snap_idx] = snap_x
                     P = np.concatenate([P, new])
                     refined += len(new)
+                    snapped += len(snap_idx)
                     P_tri = None
                     relax_until, relax_verdict = k + params.relax_iterations, verdict
-                    log.info("added %d vertices where the boundary misses the surface", len(new))
+                    log.info(
+                        "added %d vertices and moved %d onto creases where the boundary misses "
+                        "the surface",
+                        len(new),
+                        len(snap_idx),
+                    )
                     if progress is not None:
                         progress(
                             k + 1,
@@ -396,15 +412,20 @@ def organize(
         gn = np.sqrt(np.einsum("ij,ij->i", gv[bverts], gv[bverts]))
         off = np.abs(uv[bverts]) / np.maximum(gn, 1e-300) / sv[bverts]
         move = bverts[off > params.final_tol]
-        if len(move) == 0 or attempt == params.final_rounds:
+        crease = np.zeros(len(P), dtype=bool)
+        ev_b = f.eval_active(P[bverts], 0.05 * params.f_scale * sizing.h_min)
+        crease[bverts] = _independent_normals(ev_b.act_g, ev_b.act_leaf >= 0) >= 2
+        twins = near_duplicates(P, sv, params.merge_tol, crease, params.crease_merge_tol)
+        if (len(move) == 0 and len(twins) == 0) or attempt == params.final_rounds:
             break
         drop = move[off[off > params.final_tol] > params.final_drop]
-        move = np.setdiff1d(move, drop)
+        move = np.setdiff1d(move, np.union1d(drop, twins))
+        drop = np.union1d(drop, twins)
         if len(move):
             P[move], _ = project(f, P[move], sv[move])
         if len(drop):
             P = np.delete(P, drop, axis=0)
-            log.info("dropped %d vertices exposed deep under the surface", len(drop))
+            log.info("dropped %d vertices (exposed deep under the surface or twins)", len(drop))
     criteria.append(_criteria(k + 1, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target))
 
     # Drop orphans and re-index.
@@ -421,6 +442,7 @@ def organize(
         retriangulations=n_tri,
         stop=stop,
         refined=refined,
+        snapped=snapped,
         criteria=criteria,
         timings=timings,
         sculpt={
@@ -469,6 +491,57 @@ def crease_points(
     return x, good
 
 
+def near_duplicates(
+    P: FloatArray,
+    sv: FloatArray,
+    tol: float,
+    crease: np.ndarray | None = None,
+    crease_tol: float | None = None,
+) -> IntArray:
+    """Vertices to drop so that no two are closer than ``tol`` times their smaller ``M f``.
+
+    With ``crease`` (n,) bool and ``crease_tol``, two crease vertices (on a sharp edge or a
+    corner) are also too close below ``crease_tol`` times their smaller ``M f``: they cannot
+    move apart in the optimization (corners are fixed, edge vertices slide on one line).
+    Of each close pair the vertex with the larger index goes (greedy, in index order).
+
+    P : (n, 3); sv : (n,) M f at the vertices; returns : sorted indices (j,)
+    """
+    from scipy.spatial import cKDTree
+
+    if len(P) < 2:
+        return np.zeros(0, dtype=np.int64)
+    reach = max(tol, crease_tol or 0.0) * float(sv.max())
+    pairs = cKDTree(P).query_pairs(reach, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros(0, dtype=np.int64)
+    a, b = pairs[:, 0], pairs[:, 1]
+    d = np.sqrt(np.einsum("ij,ij->i", P[a] - P[b], P[a] - P[b]))
+    smin = np.minimum(sv[a], sv[b])
+    close = d < tol * smin
+    if crease is not None and crease_tol is not None:
+        close |= crease[a] & crease[b] & (d < crease_tol * smin)
+    pairs = np.sort(pairs[close], axis=1)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    gone = np.zeros(len(P), dtype=bool)
+    for i, j in pairs:
+        if not gone[i]:
+            gone[j] = True
+    return np.flatnonzero(gone)
+
+
+def _independent_normals(act_g: FloatArray, valid: np.ndarray) -> IntArray:
+    """How many of the active pieces' normals are independent (singular values of the unit
+    normals above 0.3 of the largest, i.e. creases sharper than about 33 degrees).
+
+    act_g : (j, K, 3); valid : (j, K) bool; returns : (j,) int
+    """
+    g = np.where(valid[:, :, None], act_g, 0.0)
+    g = g / np.maximum(np.sqrt(np.einsum("jki,jki->jk", g, g)), 1e-300)[:, :, None]
+    sig = np.linalg.svd(g, compute_uv=False)
+    return (sig > 0.3 * sig[:, :1]).sum(axis=1)
+
+
 def _progress_stats(P, T, fmax, min_dih, eps_hat) -> dict:
     return {
         "vertices": len(P),
@@ -479,7 +552,7 @@ def _progress_stats(P, T, fmax, min_dih, eps_hat) -> dict:
     }
 
 
-def _surface_refinement(P, f, size, eps_hat, sizing, params, sstats) -> FloatArray:
+def _surface_refinement(P, f, size, eps_hat, sizing, params, sstats):
     """The refinement points of :func:`_refinement_points` on a fresh triangulation of P."""
     uv, gv = f.eval(P)
     T = sculpt(
@@ -514,7 +587,11 @@ def _refinement_points(
     the others farthest first; one closer than ``M f / 2`` to a candidate already taken, or
     than ``M f / 4`` to a vertex, is skipped.
 
-    P : (n, 3); faces : (k, 3) outward boundary triangles; returns : (j, 3)
+    A crease point closer than ``M f / 4`` to a boundary vertex moves that vertex onto it
+    instead (the vertex sat just off the edge).
+
+    P : (n, 3); faces : (k, 3) outward boundary triangles
+    returns : new points (j, 3), ids of vertices to move (i,), their new positions (i, 3)
     """
     from scipy.spatial import cKDTree
 
@@ -534,15 +611,24 @@ def _refinement_points(
     s = np.concatenate([s0[: len(faces)][good], s0[off][okv]])
     first = np.concatenate([np.ones(int(good.sum()), bool), np.zeros(int(okv.sum()), bool)])
     if len(x) == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     d_mesh = _distance_to_triangles(x, P, faces, k=4) / s
     far = d_mesh > tol
     x, s, first, d_mesh = x[far], s[far], first[far], d_mesh[far]
     if len(x) == 0:
-        return np.zeros((0, 3))
-    d_vert, _ = cKDTree(P).query(x, k=1)
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    d_vert, near = cKDTree(P).query(x, k=1)
     keep = d_vert > 0.25 * s
+    # a crease point with a boundary vertex close by: that vertex moves onto the crease
+    on_b = np.zeros(len(P), dtype=bool)
+    on_b[faces.ravel()] = True
+    sn = np.flatnonzero(~keep & first & on_b[near])
+    sn = sn[np.argsort(-d_mesh[sn], kind="stable")]
+    snap_idx, pick = np.unique(near[sn], return_index=True)
+    snap_x = x[sn[pick]]
     x, s, first, d_mesh = x[keep], s[keep], first[keep], d_mesh[keep]
+    if len(x) == 0:
+        return np.zeros((0, 3)), snap_idx, snap_x
     order = np.lexsort((-d_mesh, ~first))
     x, s = x[order], s[order]
     taken: list[int] = []
@@ -553,7 +639,7 @@ def _refinement_points(
             continue
         taken.append(i)
         blocked[tree.query_ball_point(x[i], 0.5 * s[i])] = True
-    return x[taken]
+    return x[taken], snap_idx, snap_x
 
 
 def _criteria(k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target) -> Criteria:

@@ -295,6 +295,7 @@ def generate(
             "converged": org.converged,
             "stop": org.stop,
             "refined_vertices": org.refined,
+            "snapped_vertices": org.snapped,
             "eps_hat_halved": org.halved,
             "timings_s": org.timings,
             "sculpt_removed": org.sculpt,

@@ -24,17 +24,18 @@ def test_refinement_adds_surface_vertices_under_deep_faces_only():
     p = icosahedron()
     faces = ConvexHull(p).simplices
     # every face centroid lies 0.205 inside the unit sphere: with M f = 1, all 20 are deep
-    new = _refinement_points(p, faces, sphere, lambda x: np.ones(len(x)), 0.08)
+    new, snap, _ = _refinement_points(p, faces, sphere, lambda x: np.ones(len(x)), 0.08)
+    assert len(snap) == 0  # a sphere has no creases
     assert len(new) == 20
     np.testing.assert_allclose(np.linalg.norm(new, axis=1), 1.0, atol=1e-3)
     # each new vertex sits over its own face (the dual dodecahedron), far from the old ones
     d = np.linalg.norm(new[:, None] - p[None], axis=2).min(axis=1)
     assert d.min() > 0.25
     # with a tolerance above the depth, nothing is added
-    assert len(_refinement_points(p, faces, sphere, lambda x: np.ones(len(x)), 0.25)) == 0
+    assert len(_refinement_points(p, faces, sphere, lambda x: np.ones(len(x)), 0.25)[0]) == 0
     # candidates closer than M f / 2 to one already taken are skipped: with M f = 3, one
     # point blocks everything within 1.5, and the vertices themselves are too close
-    few = _refinement_points(p, faces, sphere, lambda x: np.full(len(x), 3.0), 0.01)
+    few, _, _ = _refinement_points(p, faces, sphere, lambda x: np.full(len(x), 3.0), 0.01)
     assert len(few) == 0
 
 
@@ -80,3 +81,53 @@ def test_crease_points_find_box_edges_and_corners():
     xf = np.column_stack([1 - 0.05 * rng.random(10), 0.2 * rng.random(10), 0.2 * rng.random(10)])
     _, ok = crease_points(box, xf, np.full(10, 0.5))
     assert not ok.any()
+
+
+def test_near_duplicates_drop_one_of_each_close_pair():
+    from meshing.organize import near_duplicates
+
+    p = np.array([[0, 0, 0], [1, 0, 0], [1.01, 0, 0], [2, 0, 0], [2, 0.001, 0], [2, 0, 0.001]])
+    sv = np.ones(len(p))
+    np.testing.assert_array_equal(near_duplicates(p, sv, 0.15), [2, 4, 5])
+    # the tolerance is relative to the smaller size of the pair
+    sv2 = sv.copy()
+    sv2[2] = 0.05
+    np.testing.assert_array_equal(near_duplicates(p, sv2, 0.15), [4, 5])
+    assert len(near_duplicates(p[:2], sv[:2], 0.15)) == 0
+
+
+def test_crease_vertices_merge_at_a_larger_distance():
+    from meshing.organize import near_duplicates
+
+    p = np.array([[0, 0, 0], [0.3, 0, 0], [5, 0, 0], [5.3, 0, 0]])
+    sv = np.ones(4)
+    crease = np.array([True, True, False, True])
+    assert len(near_duplicates(p, sv, 0.15)) == 0
+    # 0.3 apart: merged only where both are crease vertices
+    np.testing.assert_array_equal(near_duplicates(p, sv, 0.15, crease, 0.35), [1])
+
+
+def test_refinement_moves_a_vertex_next_to_a_cut_edge_onto_it():
+    """A cube whose edge x = y = 1 (at z near 0) is cut off by a chamfer face: the vertex
+    nearest to the missing edge moves onto it."""
+    from meshing.implicit.primitives import Box
+
+    box = Box([0, 0, 0], [2, 2, 2])
+    # a strip of the two faces x = 1 and y = 1 near z = 0, the edge between them replaced by
+    # a chamfer from (1, 0.8) to (0.8, 1); vertex 4 sits 0.2 from the edge on the face x = 1
+    p = np.array(
+        [
+            [1.0, 0.8, -0.5],
+            [1.0, 0.8, 0.5],
+            [0.8, 1.0, -0.5],
+            [0.8, 1.0, 0.5],
+            [1.0, 0.6, 0.0],
+            [0.6, 1.0, 0.0],
+        ]
+    )
+    faces = np.array([[0, 2, 1], [1, 2, 3], [4, 0, 1], [5, 3, 2]])
+    new, snap, to = _refinement_points(p, faces, box, lambda x: np.full(len(x), 0.5), 0.08)
+    assert len(snap) + len(new) >= 1
+    pts = np.concatenate([new, to])
+    # everything proposed lies on the edge x = y = 1
+    np.testing.assert_allclose(pts[:, :2], 1.0, atol=1e-6)
