@@ -76,11 +76,12 @@ class OrganizeParams:
     and go on for relax_iterations more iterations (once)."""
     refine_tol: float = 0.08
     relax_iterations: int = 20
-    merge_tol: float = 0.15
-    """Final rounds: of two vertices closer than merge_tol * M f (pulled into one corner),
-    one is dropped."""
-    crease_merge_tol: float = 0.35
-    """... and of two vertices on sharp edges or corners closer than this (units of M f)."""
+    merge_tol: float = 0.0
+    """Final rounds: of two vertices closer than merge_tol * M f, one is dropped (0: off)."""
+    crease_merge_tol: float | None = None
+    """... and of two vertices on sharp edges or corners closer than this (units of M f).
+    Both are off by default: with 0.15 / 0.35 the optimized D6 went from 0.9 to 5.5 degrees,
+    but a drop at a corner of D6 let sculpting expose an interior vertex 2.2 h deep."""
     max_iterations: int = 200
     check_every: int = 10
     check_below_fmax: float = 0.3
@@ -412,10 +413,13 @@ def organize(
         gn = np.sqrt(np.einsum("ij,ij->i", gv[bverts], gv[bverts]))
         off = np.abs(uv[bverts]) / np.maximum(gn, 1e-300) / sv[bverts]
         move = bverts[off > params.final_tol]
-        crease = np.zeros(len(P), dtype=bool)
-        ev_b = f.eval_active(P[bverts], 0.05 * params.f_scale * sizing.h_min)
-        crease[bverts] = _independent_normals(ev_b.act_g, ev_b.act_leaf >= 0) >= 2
-        twins = near_duplicates(P, sv, params.merge_tol, crease, params.crease_merge_tol)
+        twins = np.zeros(0, dtype=np.int64)
+        if attempt < 2 and (params.merge_tol > 0 or params.crease_merge_tol):
+            # early rounds only: the later ones must still be free to repair what a drop exposes
+            crease = np.zeros(len(P), dtype=bool)
+            ev_b = f.eval_active(P[bverts], 0.05 * params.f_scale * sizing.h_min)
+            crease[bverts] = _independent_normals(ev_b.act_g, ev_b.act_leaf >= 0) >= 2
+            twins = near_duplicates(P, sv, params.merge_tol, crease, params.crease_merge_tol)
         if (len(move) == 0 and len(twins) == 0) or attempt == params.final_rounds:
             break
         drop = move[off[off > params.final_tol] > params.final_drop]
