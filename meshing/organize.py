@@ -320,7 +320,12 @@ def organize(
                     if verdict == "stagnation":
                         P = P_best  # go on from the positions that failed the least
                     new, snap_idx = np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
-                    if params.refine:
+                    if params.refine and verdict == "criteria":
+                        # P is the triangulated state: its boundary faces are at hand
+                        new, snap_idx, snap_x = _refinement_points(
+                            P, faces, f, size, params.refine_tol
+                        )
+                    elif params.refine:
                         new, snap_idx, snap_x = _surface_refinement(
                             P, f, size, eps_hat, sizing, params, sstats
                         )
@@ -460,6 +465,11 @@ def organize(
     )
 
 
+CREASE_SV = 0.3
+"""Active pieces count as independent when their singular value exceeds this share of the
+largest: two unit normals at angle a give tan(a / 2), so creases sharper than about 33 deg."""
+
+
 def crease_points(
     f, x: FloatArray, size: FloatArray, iters: int = 12
 ) -> tuple[FloatArray, IntArray]:
@@ -482,7 +492,7 @@ def crease_points(
         r = np.where(ok, ev.act_u, 0.0)  # (j, K)
         J = np.where(ok[:, :, None], ev.act_g, 0.0)  # (j, K, 3)
         U, sig, Vt = np.linalg.svd(J, full_matrices=False)  # (j,K,K'), (j,K'), (j,K',3)
-        keep = sig > 0.3 * sig[:, :1]
+        keep = sig > CREASE_SV * sig[:, :1]
         rank = keep.sum(axis=1)
         inv = np.where(keep, 1.0 / np.where(keep, sig, 1.0), 0.0)
         coef = np.einsum("jka,jk->ja", U, r) * inv  # (j, K')
@@ -543,7 +553,7 @@ def _independent_normals(act_g: FloatArray, valid: np.ndarray) -> IntArray:
     g = np.where(valid[:, :, None], act_g, 0.0)
     g = g / np.maximum(np.sqrt(np.einsum("jki,jki->jk", g, g)), 1e-300)[:, :, None]
     sig = np.linalg.svd(g, compute_uv=False)
-    return (sig > 0.3 * sig[:, :1]).sum(axis=1)
+    return (sig > CREASE_SV * sig[:, :1]).sum(axis=1)
 
 
 def _progress_stats(P, T, fmax, min_dih, eps_hat) -> dict:
@@ -557,7 +567,7 @@ def _progress_stats(P, T, fmax, min_dih, eps_hat) -> dict:
 
 
 def _surface_refinement(P, f, size, eps_hat, sizing, params, sstats):
-    """The refinement points of :func:`_refinement_points` on a fresh triangulation of P."""
+    """:func:`_refinement_points` on a fresh triangulation of P (a state kept from earlier)."""
     uv, gv = f.eval(P)
     T = sculpt(
         P,
@@ -580,7 +590,7 @@ def _refinement_points(
     f,
     size: Callable[[FloatArray], FloatArray],
     tol: float,
-) -> FloatArray:
+) -> tuple[FloatArray, IntArray, FloatArray]:
     """New surface vertices where the true surface is still far from the boundary mesh.
 
     Candidates are points of the true surface under the boundary: the crease point (sharp
