@@ -220,6 +220,31 @@ FIDELITY = [
 ]
 
 
+def acceptance_table(title: str, checks: list, rows: list[dict], before: bool = False):
+    """A pass/fail table: each cell the figure and its verdict. With ``before`` the figures
+    of the self-organized mesh are judged, else the final ones; a bound ``"before"`` means
+    the self-organized mesh's own figure."""
+    lines = [
+        "",
+        f"## {title}",
+        "",
+        "| case | " + " | ".join(c[0] for c in checks) + " |",
+        "|---|" + "---|" * len(checks),
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['case']} | " + " | ".join("error" for _ in checks) + " |")
+            continue
+        b4 = r.get("before", r)
+        row = b4 if before else r
+        cells = []
+        for _, k, op, b in checks:
+            bound = b4.get(k) if b == "before" else b
+            cells.append(f"{_fmt(row.get(k))} {_mark(row, k, op, bound)}")
+        lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _fmt(v) -> str:
     if isinstance(v, bool) or v is None:
         return {True: "yes", False: "no", None: "-"}[v]
@@ -277,39 +302,9 @@ def write_results(rows: list[dict], out: Path) -> None:
             f" ({r.get('stop') or ('criteria' if r['converged'] else 'cap')}) |"
         )
     lines += optimization_table(rows)
-    lines += [
-        "",
-        "## Acceptance of the core mesher (issue 2)",
-        "",
-        "| case | " + " | ".join(c[0] for c in CHECKS) + " |",
-        "|---|" + "---|" * len(CHECKS),
-    ]
-    for r in rows:
-        if "error" in r:
-            lines.append(f"| {r['case']} | " + " | ".join("error" for _ in CHECKS) + " |")
-            continue
-        b4 = r.get("before", r)
-        cells = [f"{_fmt(b4.get(k))} {_mark(b4, k, op, b)}" for _, k, op, b in CHECKS]
-        lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "Figures of the self-organized mesh, before the optimize stage (same tets).",
-        "",
-        "## Fidelity after optimization (issue 3)",
-        "",
-        "| case | " + " | ".join(c[0] for c in FIDELITY) + " |",
-        "|---|" + "---|" * len(FIDELITY),
-    ]
-    for r in rows:
-        if "error" in r:
-            lines.append(f"| {r['case']} | " + " | ".join("error" for _ in FIDELITY) + " |")
-            continue
-        b4 = r.get("before", r)
-        cells = []
-        for _, k, op, b in FIDELITY:
-            bound = b4.get(k) if b == "before" else b
-            cells.append(f"{_fmt(r.get(k))} {_mark(r, k, op, bound)}")
-        lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
+    lines += acceptance_table("Acceptance of the core mesher (issue 2)", CHECKS, rows, before=True)
+    lines += ["", "Figures of the self-organized mesh, before the optimize stage (same tets)."]
+    lines += acceptance_table("Fidelity after optimization (issue 3)", FIDELITY, rows)
     lines += [
         "",
         "Peak memory is the maximum resident set size of the process that meshed the "

@@ -127,6 +127,16 @@ async def _drain() -> Message:
 # --- helpers ---------------------------------------------------------------------------------
 
 
+_JOB_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/MeshJob"}}},
+    }
+}
+"""OpenAPI request body of the routes that take a job description (parsed by hand, so that
+errors name the JSON path)."""
+
+
 def _iso(t: float | None) -> str | None:
     if t is None:
         return None
@@ -383,14 +393,7 @@ def create_app(
         status_code=202,
         operation_id="createJob",
         tags=["jobs"],
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/json": {"schema": {"$ref": "#/components/schemas/MeshJob"}}
-                },
-            }
-        },
+        openapi_extra=_JOB_BODY,
     )
     def create_job(
         request: Request,
@@ -435,14 +438,7 @@ def create_app(
         "/v1/jobs:validate",
         operation_id="validateJob",
         tags=["jobs"],
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/json": {"schema": {"$ref": "#/components/schemas/MeshJob"}}
-                },
-            }
-        },
+        openapi_extra=_JOB_BODY,
     )
     def validate_job(request: Request, tenant: Tenant, body: bytes = Depends(_body)):
         """Check a job description and estimate its size; nothing is enqueued."""

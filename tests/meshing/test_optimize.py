@@ -33,7 +33,7 @@ def _random_tets(rng, m, inverted):
     return X, s
 
 
-def _fd_derivatives(X, s, eps, h=1e-6):
+def _fd_derivatives(X, s, eps, h=1e-6, power=1.0):
     """Central differences of the energy (gradient) and of the analytic gradient (Hessian)."""
     m = X.shape[0]
     G = np.zeros((m, 4, 3))
@@ -43,9 +43,11 @@ def _fd_derivatives(X, s, eps, h=1e-6):
             Xp, Xm = X.copy(), X.copy()
             Xp[:, a, i] += h
             Xm[:, a, i] -= h
-            G[:, a, i] = (opt.element_energy(Xp, s, eps) - opt.element_energy(Xm, s, eps)) / (2 * h)
-            gp = opt.element_derivatives(Xp, s, eps, hessian="none")[1]
-            gm = opt.element_derivatives(Xm, s, eps, hessian="none")[1]
+            ep = opt.element_energy(Xp, s, eps, power=power)
+            em = opt.element_energy(Xm, s, eps, power=power)
+            G[:, a, i] = (ep - em) / (2 * h)
+            gp = opt.element_derivatives(Xp, s, eps, hessian="none", power=power)[1]
+            gm = opt.element_derivatives(Xm, s, eps, hessian="none", power=power)[1]
             H[:, :, 3 * a + i] = ((gp - gm) / (2 * h)).reshape(m, 12)
     return G, H
 
@@ -175,21 +177,8 @@ def test_powered_energy_derivatives_match_finite_differences(power):
     assert len(X) > 10
     E, G, H = opt.element_derivatives(X, s, hessian="exact", power=power)
     np.testing.assert_allclose(E, opt.element_energy(X, s, power=power), rtol=1e-13)
-    h = 1e-6
     m = len(X)
-    G_fd = np.zeros((m, 4, 3))
-    H_fd = np.zeros((m, 12, 12))
-    for a in range(4):
-        for i in range(3):
-            Xp, Xm = X.copy(), X.copy()
-            Xp[:, a, i] += h
-            Xm[:, a, i] -= h
-            ep = opt.element_energy(Xp, s, power=power)
-            em = opt.element_energy(Xm, s, power=power)
-            G_fd[:, a, i] = (ep - em) / (2 * h)
-            gp = opt.element_derivatives(Xp, s, hessian="none", power=power)[1]
-            gm = opt.element_derivatives(Xm, s, hessian="none", power=power)[1]
-            H_fd[:, :, 3 * a + i] = ((gp - gm) / (2 * h)).reshape(m, 12)
+    G_fd, H_fd = _fd_derivatives(X, s, 0.0, power=power)
     gscale = np.abs(G).reshape(m, -1).max(axis=1)[:, None, None]
     hscale = np.abs(H).reshape(m, -1).max(axis=1)[:, None, None]
     np.testing.assert_allclose(G / gscale, G_fd / gscale, rtol=0, atol=1e-7)
