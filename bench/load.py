@@ -90,6 +90,9 @@ def main() -> None:
             "MESHGEN_DATA_DIR": tmp,
             "MESHGEN_KEY_PREFIX": "bench",
             "MESHGEN_QUEUE": f"bench-{port}",
+            # the submission path is measured, not the per-tenant limits
+            "MESHGEN_RATE_LIMIT_PER_MIN": "0",
+            "MESHGEN_MAX_ACTIVE_JOBS": "0",
         }
         cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "0"]
         proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stderr=subprocess.DEVNULL)

@@ -46,7 +46,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import LOCAL_TENANT, Keyring
 from service.problems import Problem, install_handlers, problem_response
-from worker.jobs import IdempotencyConflict, IdempotencyPending, JobQueue
+from worker.jobs import IdempotencyConflict, IdempotencyPending, JobQueue, Refused
 from worker.records import STATES, JobRecord
 from worker.settings import Settings
 from worker.store import StoreError, check_name
@@ -428,6 +428,10 @@ def create_app(
                 "idempotency_in_flight",
                 "a request with this Idempotency-Key is still being processed",
                 headers={"Retry-After": "1"},
+            ) from None
+        except Refused as exc:
+            raise Problem(
+                429, exc.code, exc.message, headers={"Retry-After": str(exc.retry_after)}
             ) from None
         response.headers["Location"] = f"/v1/jobs/{rec.id}"
         if not created:

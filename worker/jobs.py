@@ -32,11 +32,12 @@ from rq.job import Job, JobStatus
 from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
 
+from worker.limits import Limits, Refused
 from worker.records import JobRecord, Records, new_job_id
 from worker.settings import Settings
 from worker.store import DirectoryStore, ResultStore
 
-__all__ = ["TASK", "IdempotencyConflict", "IdempotencyPending", "JobQueue"]
+__all__ = ["TASK", "IdempotencyConflict", "IdempotencyPending", "JobQueue", "Refused"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,7 @@ class JobQueue:
         self.records = Records(redis, settings.key_prefix, settings.retention_s)
         self.store = store or DirectoryStore(settings.results_dir)
         self.queue = Queue(settings.queue, connection=redis, serializer=JSONSerializer)
+        self.limits = Limits(settings, redis)
 
     # submission -----------------------------------------------------------------------------
 
@@ -80,7 +82,8 @@ class JobQueue:
         idempotency_key: str | None = None,
     ) -> tuple[JobRecord, bool]:
         """Create and enqueue a job; returns ``(record, created)``. With an idempotency key, a
-        repeated identical request returns the first job (``created`` False)."""
+        repeated identical request returns the first job (``created`` False). A new job must
+        pass the tenant's limits (:mod:`worker.limits`), else :class:`Refused` is raised."""
         if idempotency_key is None:
             return self._create(tenant, spec, estimate, webhook), True
         digest = body_digest({"spec": spec, "webhook": webhook})
@@ -116,12 +119,17 @@ class JobQueue:
         self, tenant: str, spec: dict[str, Any], estimate: dict | None, webhook: str | None
     ) -> JobRecord:
         job_id = new_job_id()
-        with self.redis.pipeline() as pipe:
-            self._enqueue(job_id, pipe)  # RQ starts the MULTI block, so it goes first
-            rec = self.records.create(
-                tenant, spec, job_id=job_id, estimate=estimate, webhook=webhook, pipeline=pipe
-            )
-            pipe.execute()
+        self.limits.admit(tenant, job_id)  # raises Refused: 429 at the API
+        try:
+            with self.redis.pipeline() as pipe:
+                self._enqueue(job_id, pipe)  # RQ starts the MULTI block, so it goes first
+                rec = self.records.create(
+                    tenant, spec, job_id=job_id, estimate=estimate, webhook=webhook, pipeline=pipe
+                )
+                pipe.execute()
+        except BaseException:
+            self.limits.release(tenant, job_id)
+            raise
         return rec
 
     def _enqueue(self, job_id: str, pipeline: Any = None) -> None:

@@ -14,7 +14,9 @@ one, and a job that already ended is never run again.
 Keys, all under ``<prefix>:``: ``job:<id>`` (hash), ``tenant:<tenant>:jobs`` (sorted set by
 creation time, for listing), ``active`` (set of ids not yet ended, for the reaper),
 ``expires`` (sorted set of ended ids by deletion time), ``idem:<tenant>:<key hash>``
-(idempotency), ``metrics`` (hash of counters).
+(idempotency), ``metrics`` (hash of counters), ``usage`` (hash: bytes of committed results by
+tenant, kept by :meth:`Records.finish` and :meth:`Records.delete`; the quota of
+:mod:`worker.limits` reads it).
 """
 
 from __future__ import annotations
@@ -170,6 +172,21 @@ return {state or '', 0}
 """
 
 
+# KEYS: job hash, active set, expires zset, usage hash. ARGV: id, tenant key prefix.
+_DELETE = """
+local tenant = redis.call('HGET', KEYS[1], 'tenant')
+local stored = tonumber(redis.call('HGET', KEYS[1], 'stored_bytes') or '0')
+redis.call('DEL', KEYS[1])
+redis.call('SREM', KEYS[2], ARGV[1])
+redis.call('ZREM', KEYS[3], ARGV[1])
+if tenant then
+  redis.call('ZREM', ARGV[2] .. tenant .. ':jobs', ARGV[1])
+  if stored > 0 then redis.call('HINCRBY', KEYS[4], tenant, -stored) end
+end
+return 1
+"""
+
+
 class Records:
     """The job records of one deployment (one key prefix) in one Redis database."""
 
@@ -181,6 +198,7 @@ class Records:
         self._progress = redis.register_script(_PROGRESS)
         self._finish = redis.register_script(_FINISH)
         self._cancel = redis.register_script(_CANCEL)
+        self._delete = redis.register_script(_DELETE)
 
     # keys -----------------------------------------------------------------------------------
 
@@ -197,6 +215,10 @@ class Records:
     @property
     def expires_key(self) -> str:
         return f"{self.prefix}:expires"
+
+    @property
+    def usage_key(self) -> str:
+        return f"{self.prefix}:usage"
 
     @property
     def metrics_key(self) -> str:
@@ -371,6 +393,9 @@ class Records:
             pairs += ["progress", json.dumps(progress, allow_nan=False)]
         if committed_attempt is not None:
             pairs += ["committed_attempt", committed_attempt]
+        stored = sum(int(a.get("size", 0)) for a in artifacts or [])
+        if artifacts is not None:
+            pairs += ["stored_bytes", str(stored)]
         ok = self._finish(
             keys=[self.key(job_id), self.active_key, self.expires_key],
             args=[
@@ -382,6 +407,10 @@ class Records:
             ],
         )
         if ok:
+            if stored:
+                tenant = self.field(job_id, "tenant")
+                if tenant:
+                    self.redis.hincrby(self.usage_key, tenant, stored)
             self._count_end(job_id, state, now)
         return bool(ok)
 
@@ -410,14 +439,11 @@ class Records:
         return state.decode() if isinstance(state, bytes) else str(state)
 
     def delete(self, job_id: str) -> None:
-        tenant = self.field(job_id, "tenant")
-        pipe = self.redis.pipeline()
-        pipe.delete(self.key(job_id))
-        pipe.srem(self.active_key, job_id)
-        pipe.zrem(self.expires_key, job_id)
-        if tenant:
-            pipe.zrem(self.tenant_key(tenant), job_id)
-        pipe.execute()
+        """Remove the record (and its share of the tenant's stored bytes, once)."""
+        self._delete(
+            keys=[self.key(job_id), self.active_key, self.expires_key, self.usage_key],
+            args=[job_id, f"{self.prefix}:tenant:"],
+        )
 
     def expire_due(self, now: float | None = None, limit: int = 100) -> list[tuple[str, str]]:
         """``(tenant, id)`` of ended jobs past retention; their records are deleted here, the

@@ -53,6 +53,18 @@ class Settings(BaseSettings):
     retries: int = Field(default=2, ge=0, description="re-runs after a worker crash")
     max_upload_bytes: int = Field(default=64 * 2**20, ge=1024, description="upload size limit")
 
+    # per-tenant admission (worker/limits.py; 0 = off)
+    rate_limit_per_min: float = Field(
+        default=60.0, ge=0, description="job submissions per minute per tenant (refill rate)"
+    )
+    rate_burst: int = Field(default=30, ge=1, description="submissions a tenant may make at once")
+    max_active_jobs: int = Field(
+        default=100, ge=0, description="queued plus running jobs per tenant"
+    )
+    max_stored_mb: int = Field(
+        default=10240, ge=0, description="committed result files per tenant, MiB"
+    )
+
     # lifetimes
     retention_days: float = Field(default=7.0, gt=0, description="finished jobs are then deleted")
     idempotency_ttl_s: int = Field(default=86400, ge=1)
