@@ -4,7 +4,7 @@
 field names of ``shared/SPEC-FORMAT.md``, so it takes the pydantic models of ``meshing.spec``,
 plain dicts parsed from JSON, or ``types.SimpleNamespace`` trees alike. Builders are registered
 per node type in ``BUILDERS``, the single registry of what the mesher can compile; data nodes
-(contours, point clouds, soups) register theirs with :func:`register_builder`.
+(contours, point clouds, soups, files) build through :mod:`meshing.reconstruct`.
 """
 
 from __future__ import annotations
@@ -107,6 +107,13 @@ def _twist(node, path, compile_child):
     )
 
 
+def _data(node, path, _compile):
+    # imported here: CSG-only jobs never load the reconstruction kernels (numba)
+    from meshing.reconstruct import build_data_node
+
+    return build_data_node(node, path)
+
+
 BUILDERS: dict[str, Builder] = {
     "sphere": _prim(Sphere, "center", "radius"),
     "box": _prim(Box, "center", "size"),
@@ -122,6 +129,10 @@ BUILDERS: dict[str, Builder] = {
     "rotate": _rotate,
     "scale": _scale,
     "twist": _twist,
+    "contours": _data,
+    "points": _data,
+    "soup": _data,
+    "file": _data,
 }
 """Node type -> builder."""
 

@@ -87,7 +87,9 @@ def _bounds(f, options) -> tuple[FloatArray, FloatArray, bool]:
     return lo, hi, given is not None
 
 
-def preflight(job: Any, max_vertices: int = DEFAULT_MAX_VERTICES) -> Estimate:
+def preflight(
+    job: Any, max_vertices: int = DEFAULT_MAX_VERTICES, implicit: Any = None
+) -> Estimate:
     """Estimate a job's size and refuse it early when it cannot or should not be meshed.
 
     Parameters
@@ -95,6 +97,8 @@ def preflight(job: Any, max_vertices: int = DEFAULT_MAX_VERTICES) -> Estimate:
     job : MeshJob (or any object/dict with ``domain``, ``sizing`` and ``options``)
     max_vertices : int
         Cap of the expected vertex count.
+    implicit : Implicit, optional
+        The compiled domain, when the caller has it (data nodes are costly to compile twice).
 
     Raises
     ------
@@ -106,7 +110,7 @@ def preflight(job: Any, max_vertices: int = DEFAULT_MAX_VERTICES) -> Estimate:
         No sample of the bounds lies inside the domain.
     """
     domain, sizing_spec, options = (_get(job, k) for k in ("domain", "sizing", "options"))
-    f = compile_domain(domain)
+    f = compile_domain(domain) if implicit is None else implicit
     sizing = sizing_from_spec(sizing_spec)
     lo, hi, given = _bounds(f, options)
     where = "options.bounds" if given else "domain"

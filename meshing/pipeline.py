@@ -235,8 +235,8 @@ def generate(
 
     emit("seed", message="estimating")
     t0 = time.perf_counter()
-    est = preflight(job, max_vertices=max_vertices)
     f = compile_domain(job.domain)
+    est = preflight(job, max_vertices=max_vertices, implicit=f)
     sizing = sizing_from_spec(job.sizing)
     lo, hi = (np.asarray(b, dtype=np.float64) for b in est.bounds)
     chi_target, chi_consistent = estimate_chi(f, lo, hi, sizing.h_min)

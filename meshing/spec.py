@@ -35,12 +35,14 @@ from pydantic import (
     ValidationError,
     ValidationInfo,
     field_validator,
+    model_validator,
 )
 from pydantic_core import PydanticCustomError
 
 from meshing.errors import SpecError
 
 __all__ = [
+    "MAX_DATA_ITEMS",
     "MAX_DEPTH",
     "MAX_NODES",
     "NODE_TYPES",
@@ -48,9 +50,12 @@ __all__ = [
     "Bounds",
     "Box",
     "Cone",
+    "ContourSection",
+    "Contours",
     "Cylinder",
     "Difference",
     "Ellipsoid",
+    "File",
     "Halfspace",
     "Intersection",
     "MeshJob",
@@ -116,6 +121,15 @@ def _three(value: Any) -> Any:
     if not isinstance(value, list | tuple) or len(value) != 3:
         raise PydanticCustomError(
             "vector3", "must be an array of 3 numbers (got {got})", {"got": _got(value)}
+        )
+    return value
+
+
+def _two(value: Any) -> Any:
+    """Before-validator of 2-D points: a JSON array of exactly 2 items."""
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise PydanticCustomError(
+            "vector2", "must be an array of 2 numbers (got {got})", {"got": _got(value)}
         )
     return value
 
@@ -301,9 +315,93 @@ class Twist(_Node):
     child: Node
 
 
+# Data nodes (the reconstruction of ALGORITHM.md sections 8 and 9).
+
+MAX_DATA_ITEMS = 500_000
+"""Most points, normals, vertices or faces of one data array in a job document (files: more)."""
+MAX_LOOP_POINTS = 200_000
+"""Most points of one contour loop."""
+
+Point2 = Annotated[tuple[Finite, Finite], BeforeValidator(_two)]
+Face = Annotated[tuple[StrictInt, StrictInt, StrictInt], BeforeValidator(_three)]
+Loop = Annotated[list[Point2], Field(min_length=3, max_length=MAX_LOOP_POINTS)]
+
+
+class ContourSection(_Model):
+    """One planar section: its position along the axis and its loops."""
+
+    z: Finite = Field(description="position of the section plane along the stack axis")
+    loops: list[Loop] = Field(
+        min_length=1,
+        max_length=10_000,
+        description="closed polygons [[x, y], ...]: counter-clockwise outer, clockwise holes",
+    )
+
+
+class Contours(_Node):
+    """A body from planar cross-sections (the paper's contour reconstruction)."""
+
+    type: Literal["contours"] = "contours"
+    sections: list[ContourSection] = Field(min_length=2, max_length=10_000)
+    epsilon: Positive | None = Field(
+        default=None, description="smoothing length (default 0.05 x section diameter)"
+    )
+    axis: Literal["x", "y", "z"] = "z"
+    field: Literal["vertical", "centroids"] = Field(
+        default="vertical",
+        description="interpolation direction between sections (it decides the topology)",
+    )
+
+
+class Points(_Node):
+    """A body from an oriented point cloud."""
+
+    type: Literal["points"] = "points"
+    points: list[Vec3] = Field(min_length=4, max_length=MAX_DATA_ITEMS)
+    normals: list[Direction] = Field(
+        min_length=4, max_length=MAX_DATA_ITEMS, description="outward normals, one per point"
+    )
+    epsilon: Positive | None = Field(
+        default=None, description="smoothing length (default 2 x median 8th-neighbour distance)"
+    )
+
+
+class Soup(_Node):
+    """A body from a triangle soup (holes, duplicates, flips, strays repaired)."""
+
+    type: Literal["soup"] = "soup"
+    vertices: list[Vec3] = Field(min_length=3, max_length=MAX_DATA_ITEMS)
+    faces: list[Face] = Field(min_length=1, max_length=MAX_DATA_ITEMS)
+    epsilon: Positive | None = Field(
+        default=None, description="smoothing length (default 0.01 x diameter of the data)"
+    )
+
+
+class File(_Node):
+    """A data node whose data come from a file: an upload id (service) or a path (CLI, library)."""
+
+    model_config = ConfigDict(
+        validate_by_name=True, validate_by_alias=True, serialize_by_alias=True
+    )
+
+    type: Literal["file"] = "file"
+    upload: Annotated[str, Strict(), Field(pattern=r"^up_[0-9a-f]{24}$")] | None = None
+    path: Annotated[str, Strict(), Field(min_length=1, max_length=4096)] | None = None
+    as_: Literal["soup", "points", "contours"] | None = Field(
+        default=None, alias="as", description="how to read the file (default: from its type)"
+    )
+    epsilon: Positive | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self) -> File:
+        if (self.upload is None) == (self.path is None):
+            raise PydanticCustomError("file_source", "give exactly one of `upload` and `path`")
+        return self
+
+
 _PRIMITIVES = (Sphere, Box, Cylinder, Cone, Torus, Ellipsoid, Halfspace)
 _OPERATORS = (Union, Intersection, Difference, Translate, Rotate, Scale, Twist)
-_DATA_NODES: tuple[type[_Node], ...] = ()  # contours, points, soup, file: a later issue
+_DATA_NODES: tuple[type[_Node], ...] = (Contours, Points, Soup, File)
 _NODE_CLASSES = _PRIMITIVES + _OPERATORS + _DATA_NODES
 
 NODE_TYPES: dict[str, type[_Node]] = {c.model_fields["type"].default: c for c in _NODE_CLASSES}
@@ -543,7 +641,7 @@ def _message(err: Any, owner: type[BaseModel] | None) -> tuple[str, str]:
     if kind == "missing":
         return "", "is required"
     if kind == "extra_forbidden":
-        allowed = ", ".join(owner.model_fields) if owner else ""
+        allowed = ", ".join(f.alias or k for k, f in owner.model_fields.items()) if owner else ""
         return "", "unknown field" + (f" (allowed: {allowed})" if allowed else "")
     if kind == "literal_error":
         expected = ctx.get("expected", "")

@@ -48,6 +48,15 @@ def every_node_type():
         {"type": "torus", "center": [0, 0, 0], "axis": [1, 0, 0], "major": 1, "minor": 0.25},
         {"type": "ellipsoid", "center": [1, 0, 0], "radii": [1, 0.5, 0.25]},
     ]
+    square = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    tetra = [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    prims += [
+        {"type": "contours", "sections": [{"z": 0, "loops": [square]}, {"z": 1, "loops": [square]}],
+         "epsilon": 0.1, "axis": "x", "field": "centroids"},
+        {"type": "points", "points": tetra, "normals": tetra[1:] + [[1, 1, 1]], "epsilon": 0.2},
+        {"type": "soup", "vertices": tetra, "faces": [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]},
+        {"type": "file", "path": "model.stl", "as": "soup", "epsilon": 0.05, "name": "scan"},
+    ]  # fmt: skip
     half = {"type": "halfspace", "point": [0, 0, 0], "normal": [0, 0, 1], "name": "cut"}
     tree = {
         "type": "difference",
@@ -251,8 +260,13 @@ CASES = [
     ("unknown sizing key", None, "sizing.hmin", 1, "sizing.hmin", "unknown field"),
     ("unknown type", _two_children(), "domain.children[1].type", "blob",
      "domain.children[1].type", "unknown node type"),
-    ("data node not yet", None, "domain", {"type": "points", "points": [], "normals": []},
-     "domain.type", "unknown node type"),
+    ("empty point cloud", None, "domain", {"type": "points", "points": [], "normals": []},
+     "domain.points", "at least 4 items"),
+    ("boolean face index", None, "domain",
+     {"type": "soup", "vertices": [[0, 0, 0]] * 3, "faces": [[0, 1, True]]},
+     "domain.faces[0][2]", "must be an integer"),
+    ("file with two sources", None, "domain",
+     {"type": "file", "path": "a.stl", "upload": "up_" + "0" * 24}, "domain", "exactly one of"),
     ("missing type", _two_children(), "domain.children[0]", {"radius": 1},
      "domain.children[0].type", "is required"),
     ("missing field", None, "domain", {"type": "sphere", "radius": 1}, "domain.center",

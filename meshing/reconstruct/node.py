@@ -1,0 +1,109 @@
+"""The common part of the data nodes: a smooth field clipped to the box around its data."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from meshing._typing import FloatArray
+from meshing.implicit.primitives import Primitive
+
+__all__ = ["DataError", "DataNode", "clip_box"]
+
+LIP_SAMPLES = 4096
+"""Samples of the Lipschitz estimate."""
+
+NEWTON_STEPS = 6
+"""Newton steps of :meth:`DataNode.data_distance`."""
+
+
+class DataError(ValueError):
+    """Bad input data; ``where`` is the JSON path below the node (``"faces[3]"``), or ``""``."""
+
+    def __init__(self, where: str, message: str) -> None:
+        super().__init__(f"{where}: {message}" if where else message)
+        self.where = where
+        self.detail = message
+
+
+def clip_box(lo: FloatArray, hi: FloatArray, margin: float) -> tuple[FloatArray, FloatArray]:
+    """The data box ``[lo, hi]`` grown by ``margin`` on every side."""
+    return np.asarray(lo, float) - margin, np.asarray(hi, float) + margin
+
+
+class DataNode(Primitive):
+    """A field reconstructed from data, intersected with a box that holds the data.
+
+    The field alone need not be bounded (an open sheet of triangles has a negative side that
+    extends to infinity); its intersection with the clip box is. Where the data describe a closed
+    body the box lies at least ``margin`` away from the zero level and is never active.
+    Subclasses set ``self.lo, self.hi`` (the clip box), ``self.samples (k, 3)`` (the input points,
+    for :meth:`data_distance`) and implement ``_field(x, grad)``.
+    """
+
+    type = "data"
+    n_pieces = 4
+    lo: FloatArray
+    hi: FloatArray
+    samples: FloatArray
+
+    def _field(self, x: FloatArray, grad: bool):
+        """``u (n,)`` and, when ``grad``, ``g (n, 3)`` of the reconstructed field."""
+        raise NotImplementedError
+
+    def bounds(self):
+        return self.lo.copy(), self.hi.copy()
+
+    def lipschitz(self, lo, hi):
+        """A sampled bound: twice the largest ``|grad u|`` at 4096 points of the clip box.
+
+        The fields of data have no analytic bound; the voxel topology estimate only uses this
+        to skip blocks whose centre value is far from zero.
+        """
+        if getattr(self, "_lip", None) is None:
+            rng = np.random.default_rng(0)
+            x = self.lo + rng.random((LIP_SAMPLES, 3)) * (self.hi - self.lo)
+            _, g = self._field(x, True)
+            self._lip = max(1.0, 2.0 * float(np.max(np.linalg.norm(g, axis=1))))
+        return self._lip
+
+    def _box(self, x: FloatArray) -> FloatArray:
+        c = 0.5 * (self.lo + self.hi)
+        return np.abs(x - c) - 0.5 * (self.hi - self.lo)
+
+    def _value(self, x: FloatArray) -> FloatArray:
+        u = self._field(x, False)[0]
+        return np.maximum(u, self._box(x).max(axis=1))
+
+    def _pieces(self, x: FloatArray):
+        u, g = self._field(x, True)
+        n = x.shape[0]
+        vals = np.empty((n, 4))
+        grads = np.zeros((n, 4, 3))
+        vals[:, 0] = u
+        grads[:, 0] = g
+        c = 0.5 * (self.lo + self.hi)
+        vals[:, 1:] = self._box(x)
+        sign = np.where(x >= c, 1.0, -1.0)
+        for k in range(3):
+            grads[:, k + 1, k] = sign[:, k]
+        return vals, grads
+
+    def data_distance(self) -> dict[str, float | int]:
+        """How far the zero level lies from the input points: ``{"samples", "max", "rms"}``.
+
+        Each input point is moved onto ``{u = 0}`` of the field by Newton steps along the
+        gradient; the distance is the length of the move.
+        """
+        p = self.samples
+        x = p.copy()
+        for _ in range(NEWTON_STEPS):
+            u, g = self._field(x, True)
+            g2 = np.einsum("ij,ij->i", g, g)
+            step = np.where(g2 > 1e-24, u / np.maximum(g2, 1e-24), 0.0)
+            x -= step[:, None] * g
+        dist = np.linalg.norm(x - p, axis=1)
+        return {
+            "samples": int(p.shape[0]),
+            "max": float(dist.max()) if dist.size else 0.0,
+            "rms": float(np.sqrt(np.mean(dist**2))) if dist.size else 0.0,
+        }
