@@ -93,6 +93,11 @@ def cli(debug: bool) -> None:
 # --- helpers -------------------------------------------------------------------------------------
 
 
+DATA_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".xyz")
+"""Files that ``meshgen mesh`` reads as data (a JSON file is a job, or contours if it has
+``sections`` and no ``domain``)."""
+
+
 def _read_job(path: Path) -> MeshJob:
     from meshing.spec import parse_job
 
@@ -101,6 +106,34 @@ def _read_job(path: Path) -> MeshJob:
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from exc
     return parse_job(data)
+
+
+def _is_data_file(path: Path) -> bool:
+    """A geometry file rather than a job description."""
+    suffix = path.suffix.lower()
+    if suffix in DATA_SUFFIXES:
+        return True
+    if suffix != ".json":
+        return False
+    try:
+        doc = json.loads(path.read_bytes())
+    except (OSError, ValueError, RecursionError):
+        return False  # _read_job reports it
+    return isinstance(doc, list) or (
+        isinstance(doc, dict) and "sections" in doc and "domain" not in doc
+    )
+
+
+def _data_job(path: Path, h: float | None, epsilon: float | None) -> MeshJob:
+    """The job that meshes one data file with the global size ``h``."""
+    from meshing.spec import parse_job
+
+    if h is None:
+        raise InputError(f"{path}: give the target edge length with -h/--size to mesh a data file")
+    node: dict[str, Any] = {"type": "file", "path": str(path.resolve()), "name": path.stem}
+    if epsilon is not None:
+        node["epsilon"] = epsilon
+    return parse_job({"version": 1, "domain": node, "sizing": {"h": h}})
 
 
 def _format_of(path: Path) -> str:
@@ -228,14 +261,26 @@ def validate(spec: Path, max_vertices: int | None) -> None:
     )
 
 
-@cli.command()
+@cli.command(context_settings={"help_option_names": ["--help"]})
 @click.argument("spec", type=click.Path(path_type=Path))
 @click.option(
     "-o",
     "--output",
     type=click.Path(path_type=Path, dir_okay=False),
-    required=True,
-    help="Mesh file; its extension names the format (" + ", ".join(OUTPUT_FORMATS) + ").",
+    help="Mesh file; its extension names the format (" + ", ".join(OUTPUT_FORMATS) + "). "
+    "Required for a job; for a data file the default is <name>.vtu here.",
+)
+@click.option(
+    "-h",
+    "--size",
+    "size",
+    type=click.FloatRange(min=0, min_open=True),
+    help="Target edge length: required to mesh a data file, overrides sizing.h of a job.",
+)
+@click.option(
+    "--epsilon",
+    type=click.FloatRange(min=0, min_open=True),
+    help="Smoothing length of a data file's reconstruction (default: the node's default).",
 )
 @click.option(
     "--report",
@@ -257,7 +302,9 @@ def validate(spec: Path, max_vertices: int | None) -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 def mesh(
     spec: Path,
-    output: Path,
+    output: Path | None,
+    size: float | None,
+    epsilon: float | None,
     report: Path | None,
     formats: tuple[str, ...],
     seed: int | None,
@@ -266,22 +313,37 @@ def mesh(
     max_vertices: int | None,
     quiet: bool,
 ) -> None:
-    """Mesh the job SPEC and write the mesh to OUTPUT.
+    """Mesh SPEC, a job description or a data file, and write the mesh to OUTPUT.
 
-    Besides OUTPUT, every format given with --format (or, without it, every format in the
-    job's `outputs`) is written next to it under the same stem.
+    SPEC is a job (JSON) or a geometry file meshed on its own: a triangle soup (STL, OBJ, PLY,
+    OFF), an oriented point cloud (XYZ with normals, PLY without faces) or contours (JSON with
+    "sections"), e.g. `meshgen mesh model.stl -h 0.05`. Besides OUTPUT, every format given with
+    --format (or, without it, every format in the job's `outputs`) is written next to it under
+    the same stem.
     """
     started = time.perf_counter()
-    job = _read_job(spec)
+    if _is_data_file(spec):
+        job = _data_job(spec, size, epsilon)
+        size = None
+        if output is None:
+            output = Path(spec.stem + ".vtu")
+    else:
+        job = _read_job(spec)
+        if epsilon is not None:
+            raise InputError("--epsilon applies to data files; set `epsilon` in the job")
+        if output is None:
+            raise InputError("give the mesh file with -o/--output")
     overrides = {"seed": seed, "max_iterations": max_iterations}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if no_optimize:
         overrides["optimize"] = False
-    if overrides:
+    if overrides or size is not None:
         from meshing.spec import parse_job
 
         data = job.model_dump(mode="json")
         data["options"].update(overrides)
+        if size is not None:
+            data["sizing"]["h"] = size
         try:
             job = parse_job(data)
         except SpecError as exc:  # the job was valid: the override is at fault

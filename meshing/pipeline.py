@@ -184,6 +184,29 @@ def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
     return (res.points if accepted else points), section
 
 
+DATA_TYPES = ("contours", "points", "soup")
+"""Leaf types reconstructed from data (meshing.reconstruct)."""
+
+
+def _data_report(f) -> list[dict[str, Any]]:
+    """Per data node: how far the zero level lies from the input points, and the repairs."""
+    out = []
+    for leaf in f.leaves:
+        if leaf.type not in DATA_TYPES:
+            continue
+        node = leaf.primitive
+        entry: dict[str, Any] = {
+            "name": leaf.name,
+            "type": leaf.type,
+            "epsilon": node.epsilon if hasattr(node, "epsilon") else None,
+            "distance_to_data": node.data_distance(),
+        }
+        if getattr(node, "repair_stats", None):
+            entry["repair"] = dict(node.repair_stats)
+        out.append(entry)
+    return out
+
+
 def generate(
     job: MeshJob | dict | str | Path,
     progress: Callable[[Progress], None] | None = None,
@@ -314,6 +337,9 @@ def generate(
     rep["optimized"] = optimization is not None and optimization["accepted"]
     if optimization is not None:
         rep["optimization"] = optimization
+    data = _data_report(f)
+    if data:
+        rep["data"] = data
     emit("report", local=1.0, min_dihedral=rep.get("dihedral_min_deg"), message="done")
     return MeshResult(
         points=points,

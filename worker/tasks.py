@@ -40,6 +40,7 @@ from redis import Redis
 from worker.records import Records
 from worker.settings import Settings
 from worker.store import DirectoryStore, ResultStore
+from worker.uploads import upload_resolver
 
 __all__ = ["configure", "current_settings", "run_job", "surface_document", "volume_document"]
 
@@ -289,16 +290,19 @@ def run_job(job_id: str, *, redis: Redis | None = None) -> dict[str, Any]:
 
     from meshing import generate, parse_job
     from meshing.errors import MeshingError, SpecError
+    from meshing.reconstruct.readers import use_uploads
 
     scratch: Path | None = None
     try:
         job = parse_job(rec.spec)
-        result = generate(
-            job,
-            progress=att.on_progress,
-            max_vertices=settings.max_vertices,
-            cancel=att.should_stop,
-        )
+        resolver = upload_resolver(redis, store, settings.key_prefix, rec.tenant)
+        with use_uploads(resolver):
+            result = generate(
+                job,
+                progress=att.on_progress,
+                max_vertices=settings.max_vertices,
+                cancel=att.should_stop,
+            )
         att.latest = {
             **att.latest,
             "stage": "export",

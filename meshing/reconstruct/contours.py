@@ -147,6 +147,7 @@ class ContourStack(DataNode):
             if z1 == z0:
                 raise DataError(f"sections[{i1}].z", f"equal to sections[{i0}].z = {z0}")
         self.sections = [Section(z, lp, epsilon, f"sections[{i}]") for z, i, lp in secs]
+        self.epsilon = max(s.eps for s in self.sections)
         self.axis = axis
         self.field_kind = field
         self._ix = _AXES[axis]

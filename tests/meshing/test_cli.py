@@ -186,3 +186,26 @@ def test_mesh_vertex_cap_is_exit_2(tmp_path):
     proc = meshgen("mesh", spec, "-o", tmp_path / "ball.vtu", "--max-vertices", 5)
     assert_one_line_error(proc, 2)
     assert not (tmp_path / "ball.vtu").exists()
+
+
+def test_mesh_a_data_file_with_a_size(tmp_path):
+    """`meshgen mesh model.stl -h 0.5`: an STL soup meshed on its own, report with the data fit."""
+    import meshio
+    import numpy as np
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(300, 3))
+    p /= np.linalg.norm(p, axis=1)[:, None]
+    stl = tmp_path / "ball.stl"
+    meshio.write(stl, meshio.Mesh(p, [("triangle", ConvexHull(p).simplices)]))
+    assert_one_line_error(meshgen("mesh", stl), 2, "-h/--size")
+    out, report = tmp_path / "ball.vtu", tmp_path / "r.json"
+    proc = meshgen("mesh", stl, "-h", "0.5", "-o", out, "--report", report, "--max-iterations", 30)
+    assert proc.returncode == 0, proc.stderr
+    mesh = meshio.read(out)
+    assert len(mesh.cells_dict["tetra"]) > 50
+    data = json.loads(report.read_text())["data"]
+    assert data[0]["name"] == "ball" and data[0]["type"] == "soup"
+    assert data[0]["distance_to_data"]["samples"] == 300
+    assert data[0]["distance_to_data"]["max"] < 0.05
