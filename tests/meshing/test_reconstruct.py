@@ -119,7 +119,7 @@ def test_far_field_tree_matches_the_exact_sum_near_the_surface():
     eps = 0.05
     n0, d0, _, _ = tree.mls(x, eps, theta=0.0, grad=False)
     n1, d1, gn, gd = tree.mls(x, eps)
-    assert np.max(np.abs(n1 / d1 - n0 / d0)) < 3e-3
+    assert np.max(np.abs(n1 / d1 - n0 / d0)) < 1e-3  # measured 3e-4 at theta = 0.5
     # analytic gradient of the tree's own approximant
     step = 1e-6
     u = lambda y: np.divide(*tree.mls(y, eps, grad=False)[:2])
@@ -130,7 +130,7 @@ def test_far_field_tree_matches_the_exact_sum_near_the_surface():
     assert np.allclose(g, fd, atol=1e-5)
 
 
-def test_far_field_expansion_error_falls_with_distance_like_theta_squared():
+def test_far_field_expansion_error_falls_with_distance_like_theta_cubed():
     pts = RNG.normal(size=(60, 3)) * 0.1
     nrm = RNG.normal(size=(60, 3))
     nrm /= np.linalg.norm(nrm, axis=1)[:, None]
@@ -142,7 +142,7 @@ def test_far_field_expansion_error_falls_with_distance_like_theta_squared():
         exact = tree.mls(x, 0.01, theta=0.0, grad=False)[0][0]
         approx = tree.mls(x, 0.01, theta=100.0, grad=False)[0][0]
         errs.append(abs(approx / exact - 1))
-    assert errs[1] < errs[0] / 3 and errs[2] < errs[1] / 3
+    assert errs[1] < errs[0] / 6 and errs[2] < errs[1] / 6
 
 
 def test_winding_numbers_from_the_tree():
