@@ -50,6 +50,7 @@ from worker.jobs import IdempotencyConflict, IdempotencyPending, JobQueue, Refus
 from worker.records import STATES, JobRecord
 from worker.settings import Settings
 from worker.store import StoreError, check_name
+from worker.uploads import upload_key, upload_resolver
 
 __all__ = ["create_app"]
 
@@ -205,6 +206,24 @@ def _decode_token(token: str) -> tuple[float, str]:
         ) from None
 
 
+def _file_nodes(job: Any) -> list[tuple[str, Any]]:
+    """``(JSON path, node)`` of every ``file`` node of the domain and the sizing regions."""
+    roots = [("domain", job.domain)]
+    roots += [(f"sizing.fields[{i}].region", f.region) for i, f in enumerate(job.sizing.fields)]
+    found = []
+    stack = list(reversed(roots))
+    while stack:
+        path, node = stack.pop()
+        if node.type == "file":
+            found.append((path, node))
+        kids = getattr(node, "children", None)
+        if kids is not None:
+            stack.extend((f"{path}.children[{i}]", c) for i, c in reversed(list(enumerate(kids))))
+        elif getattr(node, "child", None) is not None:
+            stack.append((f"{path}.child", node.child))
+    return found
+
+
 def _spec_problem(exc) -> Problem:
     """A SpecError as 400 (malformed or too deeply nested JSON) or 422 (invalid values)."""
     errors = list(exc.errors or [])
@@ -219,13 +238,14 @@ class EstimateCache:
         self.size = size
         self.data: OrderedDict[str, Any] = OrderedDict()
 
-    def get(self, job: Any, max_vertices: int) -> Any:
+    def get(self, job: Any, max_vertices: int, scope: str = "") -> Any:
+        """The estimate of ``job``; ``scope`` (a tenant) separates jobs that read uploads."""
         from meshing.estimate import preflight
 
         dump = job.model_dump(mode="json")
         key_doc = [dump["domain"], dump["sizing"], (dump.get("options") or {}).get("bounds")]
         key = hashlib.sha256(json.dumps(key_doc, sort_keys=True).encode()).hexdigest()
-        key += f":{max_vertices}"
+        key += f":{max_vertices}:{scope}"
         if key in self.data:
             self.data.move_to_end(key)
             cached = self.data[key]
@@ -338,8 +358,9 @@ def create_app(
         BodyLimit, limit=settings.max_body_bytes, upload_limit=settings.max_upload_bytes
     )
 
-    def validate(body: bytes) -> tuple[Any, Any]:
+    def validate(body: bytes, tenant: str) -> tuple[Any, Any]:
         from meshing.errors import SpecError
+        from meshing.reconstruct.readers import use_uploads
         from meshing.spec import parse_job
 
         if not body.strip():
@@ -351,7 +372,15 @@ def create_app(
             )
         try:
             job = parse_job(body)
-            est = estimates.get(job, settings.max_vertices)
+            files = _file_nodes(job)
+            for node_path, node in files:
+                if node.path is not None:
+                    msg = "the service reads files only as uploads: POST /v1/uploads, then `upload`"
+                    raise Problem(422, "invalid_spec", f"{node_path}.path: {msg}",
+                                  errors=[(f"{node_path}.path", msg)])  # fmt: skip
+            resolver = upload_resolver(queue.redis, queue.store, settings.key_prefix, tenant)
+            with use_uploads(resolver):
+                est = estimates.get(job, settings.max_vertices, scope=tenant if files else "")
         except SpecError as exc:
             raise _spec_problem(exc) from None
         return job, est
@@ -406,7 +435,7 @@ def create_app(
         """Submit a job description; the job is meshed asynchronously."""
         _check_media(request)
         hook = _check_webhook(webhook)
-        job, est = validate(body)
+        job, est = validate(body, tenant)
         spec = job.model_dump(mode="json")
         try:
             rec, created = queue.submit(
@@ -447,7 +476,7 @@ def create_app(
     def validate_job(request: Request, tenant: Tenant, body: bytes = Depends(_body)):
         """Check a job description and estimate its size; nothing is enqueued."""
         _check_media(request)
-        job, est = validate(body)
+        job, est = validate(body, tenant)
         return {"job": job.model_dump(mode="json"), "estimate": _estimate_doc(est)}
 
     @app.get("/v1/jobs", operation_id="listJobs", tags=["jobs"])
@@ -597,8 +626,9 @@ def create_app(
 
     @app.post("/v1/uploads", status_code=201, operation_id="createUpload", tags=["uploads"])
     async def create_upload(request: Request, tenant: Tenant):
-        """Store a geometry file (multipart field ``file``) for later use by a job's ``file``
-        node; the readers of these files arrive with the reconstruction work."""
+        """Store a geometry file (multipart field ``file``) for a job's ``file`` node, which names
+        it by the returned ``id`` (``{"type": "file", "upload": id}``); only this tenant's jobs
+        can read it."""
         form = await request.form(max_files=1, max_fields=4)
         item = form.get("file")
         if item is None or isinstance(item, str):
@@ -636,7 +666,7 @@ def create_app(
             "sha256": art.sha256,
             "created_at": _iso(time.time()),
         }
-        key = f"{settings.key_prefix}:upload:{tenant}:{upload_id}"
+        key = upload_key(settings.key_prefix, tenant, upload_id)
         queue.redis.set(key, json.dumps({**doc, "key": art.key}), ex=int(settings.retention_s))
         return JSONResponse(doc, status_code=201, headers={"Location": f"/v1/uploads/{upload_id}"})
 
