@@ -18,7 +18,10 @@ A soup's orientation cannot be trusted, nor its faces. The repair, in order:
 4. **Strays**: on a face of the true surface the winding number is 1/2 (its principal value,
    the mean of both sides); faces with a sample point where it leaves ``0.5 +- 0.3`` lie inside
    or outside the body (stray triangles, the inner parts of overlapping solids) and go, unless
-   they would be most of the area (an open sheet is no body's skin; then all stay).
+   they would be most of the area (an open sheet is no body's skin; then all stay). A stray
+   that pierces the surface also pushes the true faces around the piercing point out of the
+   band; judged again against the faces kept so far, faces of mostly kept patches come back,
+   ring by ring, for up to ``STRAY_ROUNDS`` rounds (faces of mostly stray patches never do).
 """
 
 from __future__ import annotations
@@ -49,6 +52,9 @@ AREA_REL = 1e-14
 
 STRAY_BAND = 0.3
 """A face is stray when its winding number leaves ``0.5 +- STRAY_BAND`` at a sample point."""
+
+STRAY_ROUNDS = 10
+"""Rounds that give back the faces of mostly kept patches wrongly taken for strays."""
 
 MAX_VOTES = 4
 
@@ -214,17 +220,39 @@ def repair_soup(vertices: npt.ArrayLike, faces: npt.ArrayLike) -> tuple[FloatArr
     stats["patches"] = n_patch
     # 4. strays: the principal value of the winding number (mean of both sides) at 3 points
     geo, nrm, area, ctr, fdiam = _geometry(v, f)
-    tree = build_tree(TRIANGLES, geo, nrm, area)
     samples = np.einsum("sk,mkd->msd", _STRAY_BARY, geo)
     off = (1e-6 * fdiam)[:, None, None] * nrm[:, None, :]
-    w_pv = 0.5 * (
-        tree.winding((samples + off).reshape(-1, 3)) + tree.winding((samples - off).reshape(-1, 3))
-    ).reshape(-1, 3)
-    stray = np.any(np.abs(w_pv - 0.5) > STRAY_BAND, axis=1)
+
+    def strays_against(keep, judge):
+        """Faces ``judge`` out of the band of the winding number of the faces ``keep``; a face's
+        own contribution cancels in the principal value, so kept or not it is judged alike."""
+        tree = build_tree(TRIANGLES, geo[keep], nrm[keep], area[keep])
+        s = samples[judge]
+        o = off[judge]
+        w_pv = 0.5 * (
+            tree.winding((s + o).reshape(-1, 3)) + tree.winding((s - o).reshape(-1, 3))
+        ).reshape(-1, 3)
+        return np.any(np.abs(w_pv - 0.5) > STRAY_BAND, axis=1)
+
+    everything = np.ones(f.shape[0], dtype=bool)
+    stray = strays_against(everything, everything)
     if area[stray].sum() > 0.5 * area.sum():
         # not the skin of a body (an open sheet has winding numbers near 0 on itself): keep all
         log.info("soup: winding numbers do not describe a closed body; no stray removal")
         stray[:] = False
+    # a stray that pierces the surface also pushes the winding number of the true faces around
+    # the piercing point out of the band; judged again against the faces kept so far, faces of
+    # patches that are mostly kept come back (from the rim of such a hole inwards, one ring a
+    # round); faces of patches that are mostly stray (the strays themselves) never do
+    for _ in range(STRAY_ROUNDS):
+        kept_area = np.bincount(label, weights=area * ~stray, minlength=n_patch)
+        judge = np.flatnonzero(stray & (kept_area[label] > 0.5 * parea[label]))
+        if judge.size == 0:
+            break
+        back = judge[~strays_against(~stray, judge)]
+        if back.size == 0:
+            break
+        stray[back] = False
     f = f[~stray]
     stats["strays"] = int(stray.sum())
     stats["faces"] = int(f.shape[0])
