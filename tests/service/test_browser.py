@@ -148,6 +148,11 @@ def run_example(page, url: str, example: str, *, name: str, timeout_s: float):
     page.wait_for_selector("#estimate.ok", timeout=30_000)
     shot(page, f"{name}-1-submit")
     page.click("#submit-btn")
+    return follow(page, name, timeout_s)
+
+
+def follow(page, name: str, timeout_s: float) -> list[float]:
+    """Follow the submitted job to its end, with screenshots; the progress fractions seen."""
     page.wait_for_selector("#detail:not([hidden])")
     seen, shot_running = [], False
     deadline = time.monotonic() + timeout_s
@@ -236,14 +241,16 @@ def test_invalid_job_shows_its_error_next_to_the_field(page, local_url):
     assert page.text_content("#err-sizing-h") == ""
 
 
-def test_upload_and_client_side_checks(page, local_url, tmp_path):
-    """An STL upload goes to /v1/uploads and becomes the job's domain; a wrong type is refused
-    in the page. (Meshing the upload waits for the reconstruction nodes.)"""
-    solid = meshio.Mesh(
-        np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float),
-        [("triangle", np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))],
-    )
-    stl = tmp_path / "tet.stl"
+def test_upload_an_stl_and_mesh_it(page, local_url, tmp_path):
+    """An STL soup uploaded in the page becomes the job's domain and is meshed: progress, the
+    viewer, the histogram, a download meshio reads. A wrong type is refused in the page."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(0)
+    ball = rng.normal(size=(300, 3))
+    ball /= np.linalg.norm(ball, axis=1)[:, None]
+    solid = meshio.Mesh(ball, [("triangle", ConvexHull(ball).simplices)])
+    stl = tmp_path / "ball.stl"
     meshio.write(stl, solid, binary=True)
     page.goto(local_url)
     page.wait_for_selector("body.ready")
@@ -254,7 +261,19 @@ def test_upload_and_client_side_checks(page, local_url, tmp_path):
     page.set_input_files("#file", str(stl))
     page.wait_for_selector("#upload-status.ok")
     assert '"upload": "up_' in page.input_value("#editor")
-    shot(page, "upload")
+    page.fill("#f-h", "0.5")
+    page.fill("#f-max-iterations", "40")
+    page.wait_for_selector("#estimate.ok", timeout=30_000)
+    shot(page, "upload-1-submit")
+    page.click("#submit-btn")
+    follow(page, "upload", timeout_s=240)
+    page.locator("#viewer").scroll_into_view_if_needed()
+    assert ink(shot(page, "upload-3-viewer", "#viewer")) > 0.02, "the viewer shows the mesh"
+    with page.expect_download() as dl:
+        page.click("#download-list button[data-download$='.vtu']")
+    path = tmp_path / dl.value.suggested_filename
+    dl.value.save_as(path)
+    assert len(meshio.read(path).cells_dict["tetra"]) > 50
 
 
 def test_api_key_entered_by_the_user(browser, stack):
