@@ -313,11 +313,12 @@ def write_results(rows: list[dict], out: Path) -> None:
     ]
     text = "\n".join(lines)
     if out.exists():
-        # keep the sections other benchmarks own (bench/load.py writes between its markers)
+        # keep the sections other benchmarks own (bench/load.py, bench/reconstruct.py write
+        # between their <!-- name:start --> and <!-- name:end --> markers)
         old = out.read_text()
-        i, j = old.find("<!-- load:start -->"), old.find("<!-- load:end -->")
-        if 0 <= i < j:
-            text += "\n\n## Job service load run\n\n" + old[i : j + len("<!-- load:end -->")] + "\n"
+        for m in re.finditer(r"<!-- ([\w-]+):start -->.*?<!-- \1:end -->", old, flags=re.S):
+            head = "\n\n## Job service load run\n\n" if m.group(1) == "load" else "\n\n"
+            text += head + m.group(0) + "\n"
     out.write_text(text)
 
 
