@@ -40,6 +40,7 @@ from typing import Annotated, Any
 from fastapi import Depends, FastAPI, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from redis import Redis
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -267,13 +268,20 @@ class EstimateCache:
 # --- dependencies ----------------------------------------------------------------------------
 
 
-def tenant_of(request: Request, authorization: Annotated[str | None, Header()] = None) -> str:
+BEARER = HTTPBearer(auto_error=False, description="an API key (`meshgen keys create`)")
+"""The security scheme of the OpenAPI document; the key itself is checked by :func:`tenant_of`."""
+
+
+def tenant_of(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)] = None,
+) -> str:
     """The caller's tenant from ``Authorization: Bearer <key>`` (the local tenant without keys)."""
     keyring: Keyring = request.app.state.keyring
     if keyring.open_mode:
         return LOCAL_TENANT
-    scheme, _, key = (authorization or "").partition(" ")
-    if scheme.lower() != "bearer" or not key.strip():
+    key = credentials.credentials if credentials is not None else ""
+    if not key.strip():
         raise Problem(
             401,
             "unauthorized",
@@ -383,6 +391,11 @@ def create_app(
                 est = estimates.get(job, settings.max_vertices, scope=tenant if files else "")
         except SpecError as exc:
             raise _spec_problem(exc) from None
+        except (ArithmeticError, ValueError) as exc:
+            # values the schema allows but the estimate cannot work with (denormal sizes)
+            log.warning("pre-flight estimate failed: %r", exc)
+            message = "sizes out of the range the mesher can estimate (too small or too large)"
+            raise Problem(422, "unestimable", message, errors=[("$", message)]) from None
         return job, est
 
     def _estimate_doc(est: Any) -> dict[str, Any]:
@@ -762,6 +775,115 @@ async def _body(request: Request) -> bytes:
     return await request.body()
 
 
+PROBLEM_SCHEMA = {
+    "type": "object",
+    "title": "Problem",
+    "description": "RFC 9457 problem document",
+    "required": ["type", "title", "status", "detail", "code"],
+    "properties": {
+        "type": {"type": "string"},
+        "title": {"type": "string"},
+        "status": {"type": "integer"},
+        "detail": {"type": "string"},
+        "instance": {"type": "string"},
+        "code": {"type": "string"},
+        "errors": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["path", "message"],
+                "properties": {"path": {"type": "string"}, "message": {"type": "string"}},
+            },
+        },
+    },
+}
+
+PROBLEM_STATUSES = {
+    400: "malformed request (invalid JSON, nesting too deep, bad page token)",
+    401: "missing or invalid API key",
+    404: "no such job (or another tenant's), or a result this job does not have",
+    409: "the job has no results (yet), or the same Idempotency-Key is in flight",
+    413: "the request body exceeds the limit",
+    415: "the body is not JSON",
+    422: "invalid values; `errors` names the JSON path of each",
+    429: "the tenant's submission rate or quota is exceeded (Retry-After)",
+    503: "the job store is unavailable, or no worker is alive (Retry-After)",
+}
+"""Error responses the OpenAPI document lists (each a problem document)."""
+
+
+def _error_statuses(path: str, method: str, op: dict[str, Any]) -> list[int]:
+    """The error statuses an operation can answer with (see :data:`PROBLEM_STATUSES`)."""
+    if path == "/healthz":
+        return []
+    statuses = {503}
+    if op.get("security"):
+        statuses.add(401)
+    if op.get("parameters") or "requestBody" in op:
+        statuses.add(422)
+    if "{job_id}" in path:
+        statuses.add(404)
+    if "requestBody" in op or op.get("operationId") == "createUpload":
+        statuses |= {400, 413, 415, 422}
+    if op.get("operationId") == "createJob":
+        statuses |= {409, 429}
+    if op.get("operationId") == "listJobs":
+        statuses.add(400)
+    if op.get("tags") == ["results"]:
+        statuses.add(409)
+    return sorted(statuses)
+
+
+MESH_MEDIA_TYPES = ("application/xml", "text/plain", "application/octet-stream", "model/stl")
+"""Media types of the mesh files (``worker.tasks.MEDIA_TYPES``); xdmf comes as a zip."""
+
+JOB_LINKS = {
+    "GetJob": "getJob",
+    "CancelJob": "cancelJob",
+    "DeleteJob": "deleteJob",
+    "GetMesh": "getMesh",
+    "GetReport": "getReport",
+    "GetSurface": "getSurface",
+    "GetVolume": "getVolume",
+    "GetDescription": "getDescription",
+}
+"""OpenAPI links from a created job to the operations on it (clients and stateful fuzzers)."""
+
+
+def _document_links(doc: dict[str, Any]) -> None:
+    """Links from ``createJob``'s 202, and the multipart body of ``createUpload``."""
+    for item in doc.get("paths", {}).values():
+        for op in item.values():
+            if op.get("operationId") == "createJob":
+                accepted = op["responses"].setdefault("202", {"description": "accepted"})
+                accepted["links"] = {
+                    name: {"operationId": target, "parameters": {"job_id": "$response.body#/id"}}
+                    for name, target in JOB_LINKS.items()
+                }
+            if op.get("operationId") == "getMesh":
+                media = sorted({*MESH_MEDIA_TYPES, "application/zip"})
+                op["responses"]["200"]["content"] = {m: {} for m in media}
+            if op.get("operationId") == "createUpload" and "requestBody" not in op:
+                op["requestBody"] = {
+                    "required": True,
+                    "content": {
+                        "multipart/form-data": {
+                            "schema": {
+                                "type": "object",
+                                "required": ["file"],
+                                "additionalProperties": False,
+                                "properties": {
+                                    "file": {
+                                        "type": "string",
+                                        "contentMediaType": "application/octet-stream",
+                                    }
+                                },
+                            }
+                        }
+                    },
+                }
+
+
 def _install_openapi(app: FastAPI) -> None:
     """Put the job description's JSON Schema into the OpenAPI components."""
     from fastapi.openapi.utils import get_openapi
@@ -779,6 +901,19 @@ def _install_openapi(app: FastAPI) -> None:
         comps = doc.setdefault("components", {}).setdefault("schemas", {})
         comps.update(defs)
         comps["MeshJob"] = schema
+        comps["Problem"] = PROBLEM_SCHEMA
+        for path, item in doc.get("paths", {}).items():
+            for method, op in item.items():
+                for status in _error_statuses(path, method, op):
+                    op.setdefault("responses", {})[str(status)] = {
+                        "description": PROBLEM_STATUSES[status],
+                        "content": {
+                            "application/problem+json": {
+                                "schema": {"$ref": "#/components/schemas/Problem"}
+                            }
+                        },
+                    }
+        _document_links(doc)
         app.openapi_schema = doc
         return doc
 

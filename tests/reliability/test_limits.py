@@ -73,8 +73,10 @@ def test_rate_limit_429_and_second_key_unaffected(make_api):
         assert len(listed) == accepted
     with api.client("globex") as c:
         assert [c.post("/v1/jobs", json=SAMPLE).status_code for _ in range(10)] == [202] * 10
-    print(f"S16: {accepted}/100 accepted in {elapsed:.2f} s, 100 - {accepted} got 429; "
-          "second key 10/10 accepted")
+    print(
+        f"S16: {accepted}/100 accepted in {elapsed:.2f} s, 100 - {accepted} got 429; "
+        "second key 10/10 accepted"
+    )
 
 
 def test_idempotent_replays_do_not_count(make_api):
