@@ -46,7 +46,7 @@ from redis import Redis
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import LOCAL_TENANT, Keyring
-from service.problems import Problem, install_handlers, problem_response
+from service.problems import Problem, install_handlers, problem_response, short_path
 from worker.jobs import IdempotencyConflict, IdempotencyPending, JobQueue, Refused
 from worker.records import STATES, JobRecord
 from worker.settings import Settings
@@ -229,7 +229,11 @@ def _spec_problem(exc) -> Problem:
     """A SpecError as 400 (malformed or too deeply nested JSON) or 422 (invalid values)."""
     errors = list(exc.errors or [])
     status = 400 if exc.code == "invalid_json" or (errors and errors[0][0] == "$") else 422
-    return Problem(status, exc.code, exc.message, errors=errors)
+    detail = exc.message
+    if errors and errors[0][0] != "$":  # "<path>: <message> (and n more)" with a short path
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        detail = f"{short_path(errors[0][0])}: {errors[0][1]}{more}"
+    return Problem(status, exc.code, detail, errors=errors)
 
 
 class EstimateCache:

@@ -9,6 +9,7 @@ echoed, so a problem stays small whatever was sent (at most :data:`MAX_ERRORS` e
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -59,6 +60,16 @@ class Problem(Exception):
         self.headers = headers
 
 
+SEGMENT = re.compile(r"[^.\[\]]{41,}")
+"""A path segment (an object key) longer than 40 characters: a client's key, cut short."""
+
+
+def short_path(path: str) -> str:
+    """``path`` with every key longer than 40 characters cut to 37 + ``...``, so a problem
+    never carries a long input back (the spec's messages cut values the same way)."""
+    return SEGMENT.sub(lambda m: m.group(0)[:37] + "...", path)[:300]
+
+
 def problem_response(
     status: int,
     code: str,
@@ -76,7 +87,9 @@ def problem_response(
         "code": code,
     }
     if errors:
-        body["errors"] = [{"path": p[:300], "message": m[:300]} for p, m in errors[:MAX_ERRORS]]
+        body["errors"] = [
+            {"path": short_path(p), "message": m[:300]} for p, m in errors[:MAX_ERRORS]
+        ]
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE, headers=headers)
 
 
