@@ -1,6 +1,6 @@
 """Worker processes: RQ's forking worker with the service's liveness and resource rules.
 
-:class:`MeshWorker` changes four things of ``rq.Worker`` (``shared/RELIABILITY.md`` section 5):
+:class:`MeshWorker` changes five things of ``rq.Worker`` (``shared/RELIABILITY.md`` section 5):
 
 - the heartbeat grace is ``heartbeat_grace_s`` instead of RQ's hard-coded 60 s, so with the
   reaper a crashed worker's job is re-run within about grace + reaper interval;
@@ -9,9 +9,11 @@
 - the horse runs under an address-space cap (``RLIMIT_AS``: the size at fork plus
   ``memory_limit_mb``), a backstop that turns a runaway allocation into a ``MemoryError``;
 - a watchdog, run with every heartbeat (``monitoring_interval_s``), SIGKILLs a horse that
-  exceeded ``job_timeout + timeout_grace`` (SIGALRM cannot stop compiled code), whose cancel
-  request is older than ``cancel_grace_s``, or whose job ended meanwhile, and records why;
-  a horse killed for such a reason is not retried.
+  would exceed ``job_timeout + timeout_grace`` by the next check (SIGALRM cannot stop compiled
+  code), whose cancel request is older than ``cancel_grace_s``, or whose job ended meanwhile,
+  and records why; a horse killed for such a reason is not retried;
+- a Redis outage does not end a busy worker (RQ lets the failed heartbeat quit it), and an
+  idle one retries the connection every 2 s at most.
 
 :func:`run_workers` supervises N such processes (``meshgen worker``, ``meshgen serve``),
 restarts any that exit (a worker quits when Redis goes away) and runs the reaper.
@@ -31,6 +33,8 @@ import time
 from collections.abc import Callable
 
 from redis import Redis
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
 from rq import Worker
 from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
@@ -73,6 +77,10 @@ def _limit_memory(extra_mb: int) -> None:
 class MeshWorker(Worker):
     """``rq.Worker`` with the service's grace, watchdog and per-job limits (module docstring)."""
 
+    max_connection_wait_time = 2.0
+    """An idle worker retries a lost Redis every 1-2 s (RQ: up to 60 s), so it is back within
+    seconds of a Redis restart."""
+
     def __init__(self, *args, settings: Settings | None = None, **kwargs):
         self.settings = settings or tasks.current_settings()
         kwargs.setdefault("serializer", JSONSerializer)
@@ -81,6 +89,14 @@ class MeshWorker(Worker):
         kwargs.setdefault("default_result_ttl", self.settings.rq_result_ttl_s)
         super().__init__(*args, **kwargs)
         self.records = Records(self.connection, self.settings.key_prefix, self.settings.retention_s)
+
+    @property
+    def kill_after(self) -> float:
+        """Seconds after its start at which the watchdog kills a horse still running: the
+        first check past ``job_timeout + timeout_grace - monitoring_interval``, so the kill
+        lands within ``job_timeout + timeout_grace`` whatever the phase of the checks."""
+        s = self.settings
+        return s.job_timeout + max(s.timeout_grace - float(self.job_monitoring_interval), 0.0)
 
     def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
         period = float(self.job_monitoring_interval)
@@ -96,9 +112,16 @@ class MeshWorker(Worker):
     def maintain_heartbeats(self, job: Job, execution) -> None:
         try:
             self._watchdog(job)
+        except (RedisConnectionError, RedisTimeoutError) as exc:
+            log.warning("watchdog of job %s: Redis unavailable: %s", job.id, exc)
         except Exception:  # the heartbeat must go on
             log.exception("watchdog of job %s", job.id)
-        super().maintain_heartbeats(job, execution)
+        try:
+            super().maintain_heartbeats(job, execution)
+        except (RedisConnectionError, RedisTimeoutError) as exc:
+            # RQ would let this end the worker (RELIABILITY.md: both workers exited on a 3 s
+            # outage); ride it out instead: the horse goes on, the next beat tries again
+            log.warning("heartbeat of job %s: Redis unavailable: %s", job.id, exc)
 
     def _watchdog(self, job: Job) -> None:
         s = self.settings
@@ -122,7 +145,7 @@ class MeshWorker(Worker):
                 error={"code": "canceled", "message": "canceled on request (stopped by force)"},
             )
             reason = "it did not stop within the cancel grace"
-        elif now - started > s.job_timeout + s.timeout_grace:
+        elif now - started > self.kill_after:
             self.records.finish(
                 job.id,
                 "failed",

@@ -21,6 +21,7 @@ killed work horse or a vanished worker. Full tracebacks go to the worker log onl
 from __future__ import annotations
 
 import base64
+import errno
 import hashlib
 import hmac
 import json
@@ -31,11 +32,14 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from redis import Redis
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from worker.records import Records
 from worker.settings import Settings
@@ -115,7 +119,10 @@ class _Attempt:
             return
         self.last_write = now
         self.last_poll = now
-        self._apply(self.records.progress(self.job_id, self.attempt, doc))
+        try:
+            self._apply(self.records.progress(self.job_id, self.attempt, doc))
+        except (RedisConnectionError, RedisTimeoutError) as exc:  # progress is best effort
+            log.warning("job %s: progress not written (Redis unavailable: %s)", self.job_id, exc)
 
     def on_progress(self, p: Any) -> None:
         extra = p.extra or {}
@@ -138,17 +145,39 @@ class _Attempt:
         now = time.monotonic()
         if now - self.last_poll >= 0.25:
             self.last_poll = now
-            field = self.records.redis.hmget(
-                self.records.key(self.job_id), "lease", "state", "cancel_requested"
-            )
-            lease, state, cancel = (v.decode() if v is not None else None for v in field)
-            if lease != str(self.attempt) or state != "running":
-                self.lease_lost = True
-            if cancel:
-                self.cancel_requested = True
+            try:
+                field = self.records.redis.hmget(
+                    self.records.key(self.job_id), "lease", "state", "cancel_requested"
+                )
+            except (RedisConnectionError, RedisTimeoutError):
+                field = None  # Redis away: go on; the commit waits for it
+            if field is not None:
+                lease, state, cancel = (v.decode() if v is not None else None for v in field)
+                if lease != str(self.attempt) or state != "running":
+                    self.lease_lost = True
+                if cancel:
+                    self.cancel_requested = True
         if self.elapsed() > self.timeout:
             self.timed_out = True
         return self.cancel_requested or self.lease_lost or self.timed_out
+
+
+COMMIT_PATIENCE_S = 60.0
+"""How long an attempt waits for Redis to come back to commit its result."""
+
+
+def _patiently(call: Callable[[], Any], what: str, patience: float = COMMIT_PATIENCE_S) -> Any:
+    """``call()``, retried every second while Redis is unreachable, for up to ``patience`` s
+    (a Redis restart must not cost a finished job its result; RELIABILITY.md R6)."""
+    deadline = time.monotonic() + patience
+    while True:
+        try:
+            return call()
+        except (RedisConnectionError, RedisTimeoutError) as exc:
+            if time.monotonic() > deadline:
+                raise
+            log.warning("%s: Redis unavailable (%s); retrying", what, exc)
+            time.sleep(1.0)
 
 
 def _error(code: str, message: str, errors: list[tuple[str, str]] | None = None) -> dict:
@@ -265,14 +294,17 @@ def run_job(job_id: str, *, redis: Redis | None = None) -> dict[str, Any]:
         progress = dict(att.latest) if att.latest else None
         if state == "succeeded" and progress is not None:
             progress.update(stage="done", fraction=1.0, elapsed_s=round(att.elapsed(), 3))
-        ok = records.finish(
-            job_id,
-            state,
-            attempt=attempt,
-            error=error,
-            artifacts=artifacts,
-            progress=progress,
-            committed_attempt=name if artifacts is not None else None,
+        ok = _patiently(
+            lambda: records.finish(
+                job_id,
+                state,
+                attempt=attempt,
+                error=error,
+                artifacts=artifacts,
+                progress=progress,
+                committed_attempt=name if artifacts is not None else None,
+            ),
+            what=f"job {job_id}: commit",
         )
         if not ok:
             log.warning("job %s: attempt %d lost its lease; discarding its files", job_id, attempt)
@@ -345,13 +377,25 @@ def run_job(job_id: str, *, redis: Redis | None = None) -> dict[str, Any]:
             shutil.rmtree(scratch, ignore_errors=True)
 
 
+OUT_OF_MEMORY_WORDS = (
+    "insufficient memory",
+    "out of memory",
+    "cannot allocate memory",
+    "failed to map segment",  # dlopen of a library under the address-space cap
+)
+
+
 def _out_of_memory(exc: BaseException) -> bool:
     """A failed allocation under another name (an error whose message says so, or a cause
     that is a MemoryError)."""
     seen = 0
     while exc is not None and seen < 5:
         text = str(exc).lower()
-        if isinstance(exc, MemoryError) or "insufficient memory" in text or "out of memory" in text:
+        if (
+            isinstance(exc, MemoryError)
+            or (isinstance(exc, OSError) and exc.errno == errno.ENOMEM)
+            or any(words in text for words in OUT_OF_MEMORY_WORDS)
+        ):
             return True
         exc = exc.__cause__ or exc.__context__
         seen += 1
