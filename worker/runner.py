@@ -7,7 +7,10 @@
 - the work horse asks the kernel to SIGKILL it when its parent dies (``PR_SET_PDEATHSIG``), so
   no orphaned horse goes on running after its worker was killed;
 - the horse runs under an address-space cap (``RLIMIT_AS``: the size at fork plus
-  ``memory_limit_mb``), a backstop that turns a runaway allocation into a ``MemoryError``;
+  ``memory_limit_mb``), a backstop that turns a runaway allocation into a ``MemoryError``; a
+  horse that dies in native code with its address space at the cap (a thread in the horse
+  keeps the peak in memory shared with the worker) fails its job with ``memory_limit``, not
+  retried;
 - a watchdog, run with every heartbeat (``monitoring_interval_s``), SIGKILLs a horse that
   would exceed ``job_timeout + timeout_grace`` by the next check (SIGALRM cannot stop compiled
   code), whose cancel request is older than ``cancel_grace_s``, or whose job ended meanwhile,
@@ -23,9 +26,11 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import mmap
 import os
 import resource
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -64,14 +69,39 @@ def _address_space() -> int:
         return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def _limit_memory(extra_mb: int) -> None:
+MEMORY_MARGIN = 16 * 2**20
+"""A horse that died within this much (or 2 %) of its address-space cap died of the cap."""
+
+
+def _limit_memory(extra_mb: int, shared: mmap.mmap | None = None) -> None:
     if extra_mb <= 0:
         return
     try:
         limit = _address_space() + extra_mb * 2**20
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+        if shared is not None:
+            struct.pack_into("q", shared, 0, limit)
     except (OSError, ValueError) as exc:  # pragma: no cover - platform without /proc
         log.warning("could not set the memory limit: %s", exc)
+
+
+def _watch_address_space(shared: mmap.mmap, period: float = 0.02) -> None:
+    """In the horse: a thread that keeps the peak address space in ``shared[8:16]``, so the
+    parent can tell a death at the memory cap from other crashes."""
+
+    def watch() -> None:
+        peak = 0
+        while True:
+            try:
+                size = _address_space()
+            except OSError:  # pragma: no cover - no /proc
+                return
+            if size > peak:
+                peak = size
+                struct.pack_into("q", shared, 8, peak)
+            time.sleep(period)
+
+    threading.Thread(target=watch, name="address-space", daemon=True).start()
 
 
 class MeshWorker(Worker):
@@ -104,10 +134,44 @@ class MeshWorker(Worker):
             period = min(job.timeout - working_time, period)
         return int(max(period, 1.0)) + self.settings.heartbeat_grace_s
 
+    def fork_work_horse(self, job: Job, queue) -> None:
+        # shared with the horse: its address-space cap and the peak it reached (bytes)
+        self._vm = mmap.mmap(-1, 16)
+        super().fork_work_horse(job, queue)
+
     def main_work_horse(self, job: Job, queue) -> None:
         _die_with_parent()
-        _limit_memory(self.settings.memory_limit_mb)
+        _watch_address_space(self._vm)
+        _limit_memory(self.settings.memory_limit_mb, self._vm)
         super().main_work_horse(job, queue)
+
+    def handle_work_horse_killed(self, job: Job, retpid, ret_val, rusage) -> None:
+        """A horse that died on its own (a signal, or exit without a result) with its address
+        space at the cap ran out of memory in native code (glibc's "free(): invalid pointer"
+        abort, OpenBLAS's exit): fail the job with memory_limit, so it is not retried."""
+        super().handle_work_horse_killed(job, retpid, ret_val, rusage)
+        vm = getattr(self, "_vm", None)
+        if vm is None:
+            return
+        limit, peak = struct.unpack_from("qq", vm, 0)
+        if limit > 0 and peak >= limit - max(MEMORY_MARGIN, limit // 50):
+            mb = self.settings.memory_limit_mb
+            log.warning(
+                "job %s: work horse died at its memory cap (%s, %.0f of %.0f MiB)",
+                job.id,
+                ret_val,
+                peak / 2**20,
+                limit / 2**20,
+            )
+            self.records.finish(
+                job.id,
+                "failed",
+                attempt=None,
+                error={
+                    "code": "memory_limit",
+                    "message": f"the job needs more memory than the {mb} MiB limit per job",
+                },
+            )
 
     def maintain_heartbeats(self, job: Job, execution) -> None:
         try:
@@ -192,14 +256,30 @@ WARM_UP_JOB = {
 }
 
 
+WARM_UP_MODULES = (
+    "meshing.io",
+    "meshing.quality",
+    "meshing.reconstruct.readers",
+    "rq.timeouts",
+    "worker.uploads",
+)
+"""Modules the task imports lazily; loaded before any horse is forked."""
+
+
 def warm_up() -> None:
     """Mesh a tiny job once, so every forked horse starts with the mesher's modules, shared
     libraries and compiled kernels loaded (before its memory cap, and without the delay)."""
     t0 = time.monotonic()
     try:
-        from meshing import generate
-        from meshing.io import FORMATS  # noqa: F401
+        import importlib
 
+        from meshing import generate
+
+        for name in WARM_UP_MODULES:
+            importlib.import_module(name)
+        from llvmlite import binding
+
+        binding.ffi.lib  # noqa: B018 - maps libllvmlite.so now, not under the cap
         generate(WARM_UP_JOB)
     except Exception:  # a broken mesher must not keep the worker from serving
         log.exception("worker warm-up failed")
