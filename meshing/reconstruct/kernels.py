@@ -10,9 +10,10 @@ where ``n_j`` is the outward unit normal and ``o_j = n_j . c_j``. This module ho
 weights and their gradients, compiled with numba:
 
 - points (3-D): ``W = a w(|x - p|)``;
-- segments (2-D): ``W = l^-3 I2(K1, K2)`` with the hybrid evaluation of I2 (16-point Gauss far from
-  the pole, a series near the line extension, the cancellation-free closed form otherwise), and a
-  central-difference gradient (step ``1e-3 eps``, exact to about 1e-7 relative);
+- segments (2-D): ``W = l^-3 I2(K1, K2)`` with the hybrid evaluation of I2 (8- or 16-point Gauss
+  far from the pole, a series near the line extension, the cancellation-free closed form
+  otherwise); the gradient is analytic on the Gauss branch, a central difference (step
+  ``1e-3 eps``, about 1e-7 relative) near the pole;
 - triangles (3-D): the closed form ``W = sum_edges d_e/(2 a^2 R) atan2(...)`` with an analytic
   gradient (in-plane part by the divergence theorem as line integrals over the edges, normal part by
   differentiating the closed form in ``a``), and the 7-point degree-5 Dunavant rule beyond three
@@ -46,6 +47,15 @@ GAUSS16_T = 0.5 * (_GX + 1.0)
 """16 Gauss-Legendre nodes on [0, 1]."""
 GAUSS16_W = 0.5 * _GW
 """Their weights (sum 1)."""
+
+_G8X, _G8W = np.polynomial.legendre.leggauss(8)
+GAUSS8_T = 0.5 * (_G8X + 1.0)
+"""8 Gauss-Legendre nodes on [0, 1], for poles farther than ``FAR_POLE`` from the segment."""
+GAUSS8_W = 0.5 * _G8W
+
+FAR_POLE = 3.0
+"""Pole distance (in segment lengths) beyond which 8 Gauss points reach 1e-12 relative
+(the error falls like ``(rho + sqrt(1 + rho^2))^(-2n)``)."""
 
 _G3X, _G3W = np.polynomial.legendre.leggauss(3)
 GAUSS3_T = 0.5 * (_G3X + 1.0)
@@ -94,6 +104,12 @@ def seg_i2(k1: float, k2: float) -> float:
     else:
         dt = 0.0
     rho = math.sqrt(dt * dt + k2)
+    if rho >= FAR_POLE:
+        s = 0.0
+        for g in range(8):
+            q = (GAUSS8_T[g] + k1) ** 2 + k2
+            s += GAUSS8_W[g] / (q * q)
+        return s
     if rho >= 0.5:
         s = 0.0
         for g in range(16):
@@ -141,7 +157,48 @@ def _segment_w(x0: float, x1: float, a0: float, a1: float, b0: float, b1: float,
 
 @nb.njit(**_JIT)
 def segment_weight(x0, x1, a0, a1, b0, b1, eps, grad):
-    """``W`` of the segment ``[a, b]`` at the 2-D point ``x``, and ``grad W`` into ``grad (2,)``."""
+    """``W`` of the segment ``[a, b]`` at the 2-D point ``x``, and ``grad W`` into ``grad (2,)``.
+
+    Where I2 is a Gauss sum (the pole at least 0.5 segment lengths away) the gradient is the
+    Gauss sum of the integrand's gradient, ``-2 q^-3 dq/dx`` with ``q = (t + K1)^2 + K2``;
+    nearer, a central difference of step ``1e-3 eps``.
+    """
+    d0 = b0 - a0
+    d1 = b1 - a1
+    l2 = d0 * d0 + d1 * d1
+    e0 = a0 - x0
+    e1 = a1 - x1
+    k1 = (d0 * e0 + d1 * e1) / l2
+    cross = d0 * e1 - d1 * e0
+    k2 = (cross * cross / l2 + eps * eps) / l2
+    ts = -k1
+    dt = -ts if ts < 0.0 else (ts - 1.0 if ts > 1.0 else 0.0)
+    rho = math.sqrt(dt * dt + k2)
+    if rho >= 0.5:
+        # dK1/dx = -d / l^2, dK2/dx = 2 cross dcross/dx / l^4 with dcross/dx = (d1, -d0)
+        dk1_0 = -d0 / l2
+        dk1_1 = -d1 / l2
+        c4 = 2.0 * cross / (l2 * l2)
+        dk2_0 = c4 * d1
+        dk2_1 = -c4 * d0
+        s = 0.0
+        g0 = 0.0
+        g1 = 0.0
+        far = rho >= FAR_POLE
+        for g in range(8 if far else 16):
+            t = GAUSS8_T[g] if far else GAUSS16_T[g]
+            wg = GAUSS8_W[g] if far else GAUSS16_W[g]
+            tk = t + k1
+            q = tk * tk + k2
+            iq2 = wg / (q * q)
+            s += iq2
+            c = -2.0 * iq2 / q
+            g0 += c * (2.0 * tk * dk1_0 + dk2_0)
+            g1 += c * (2.0 * tk * dk1_1 + dk2_1)
+        scale = 1.0 / (l2 * math.sqrt(l2))
+        grad[0] = g0 * scale
+        grad[1] = g1 * scale
+        return s * scale
     w = _segment_w(x0, x1, a0, a1, b0, b1, eps)
     h = _FD_REL * eps
     grad[0] = (

@@ -57,10 +57,10 @@ STRAY_ROUNDS = 10
 """Rounds that give back the faces of mostly kept patches wrongly taken for strays."""
 
 MAX_VOTES = 4
+"""Rounds of the patch orientation vote."""
 
 ENCLOSING = 0.05
 """A patch encloses volume when ``|V| > ENCLOSING`` times that of a sphere of its area."""
-"""Rounds of the patch orientation vote."""
 
 _STRAY_BARY = np.array([[0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]])
 

@@ -436,3 +436,27 @@ def test_job_document_accepts_data_nodes_inside_booleans():
         bad = {"type": "soup", "vertices": p.tolist(), "faces": [[0, 1, True]]}
         parse_job({"version": 1, "domain": bad, "sizing": {"h": 1}})
     assert err.value.errors[0][0] == "domain.faces[0][2]"
+
+
+def test_segment_weight_gradient_against_differences_on_every_branch():
+    from meshing.reconstruct.kernels import segment_value, segment_weight
+
+    rng = np.random.default_rng(11)
+    a, b = np.array([0.0, 0.0]), np.array([1.0, 0.2])
+    for scale in (0.05, 0.6, 2.0, 10.0):  # near the segment, both Gauss branches, far
+        for _ in range(20):
+            x = rng.normal(size=2) * scale + 0.5 * (a + b)
+            eps = float(rng.choice([0.01, 0.1]))
+            g = np.zeros(2)
+            w = segment_weight(x[0], x[1], *a, *b, eps, g)
+            assert w == pytest.approx(segment_value(x[0], x[1], *a, *b, eps), rel=1e-12)
+            step = 1e-5 * max(eps, scale)
+            fd = [
+                (
+                    segment_value(*(x + step * e), *a, *b, eps)
+                    - segment_value(*(x - step * e), *a, *b, eps)
+                )
+                / (2 * step)
+                for e in np.eye(2)
+            ]
+            assert np.allclose(g, fd, rtol=1e-5, atol=1e-8 * np.abs(fd).max())
