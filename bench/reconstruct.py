@@ -42,6 +42,7 @@ CASES = {
     "branches_stack": ("case_branches_stack", "contour stack, two merging capsules, 12 sections"),
     "torus_stack_noisy": ("case_torus_stack_noisy", "the torus stack, jittered, 3 jumps/section"),
     "soup": ("case_corrupted_soup", "corrupted torus soup (10 % del/dup/flip, 30 strays)"),
+    "block_soup": ("case_corrupted_block_soup", "corrupted soup of a holed box (sharp edges)"),
     "points": ("case_point_cloud", "noisy oriented point cloud of the torus (6000 points)"),
     "bored_stack": ("case_bored_stack", "contour column minus a cylinder bored through it"),
 }

@@ -391,6 +391,34 @@ def case_corrupted_soup() -> dict:
     return fig
 
 
+BLOCK = {
+    "type": "difference",
+    "children": [
+        {"type": "box", "center": [0, 0, 0], "size": [2.0, 1.6, 1.2]},
+        {"type": "cylinder", "center": [0, 0, 0], "axis": [0, 0, 1], "radius": 0.4,
+         "height": 3.0},
+    ],
+}  # fmt: skip
+"""A CSG model with sharp edges and a through hole (boundary Euler characteristic 0)."""
+
+
+def case_corrupted_block_soup() -> dict:
+    """The boundary of meshgen's own mesh of BLOCK (h = 0.12) as the triangulated model."""
+    clean = generate(job(BLOCK, 0.12))
+    pts = clean.points
+    used = np.unique(clean.faces)
+    remap = np.full(len(pts), -1)
+    remap[used] = np.arange(len(used))
+    pts, faces = pts[used], remap[clean.faces]
+    rng = np.random.default_rng(9)
+    v, f, counts = corrupt_soup(pts, faces, rng, strays=30, size=0.15)
+    dom = {"type": "soup", "vertices": v.tolist(), "faces": f.tolist(), "name": "soup"}
+    result, wall = timed_generate(job(dom, SOUP_H))
+    fig = check_mesh(result, BLOCK, SOUP_H, 0)
+    fig.update(wall_s=wall, h=SOUP_H, model_faces=len(faces), **counts)
+    return fig
+
+
 CLOUD_N = 6000
 CLOUD_SIGMA = 0.005
 CLOUD_NORMAL_SIGMA = 0.05
@@ -413,6 +441,14 @@ def case_point_cloud() -> dict:
 @pytest.mark.slow
 def test_corrupted_torus_soup_meshes_closed_with_its_topology_within_0_3_h():
     fig = case_corrupted_soup()
+    assert fig["deleted"] >= 0.1 * fig["faces_clean"] and fig["strays"] >= 24
+    assert_valid_closed(fig)
+    assert fig["two_sided_h"] <= 0.3, fig
+
+
+@pytest.mark.slow
+def test_corrupted_block_with_a_hole_soup_meshes_closed_with_its_topology_within_0_3_h():
+    fig = case_corrupted_block_soup()
     assert fig["deleted"] >= 0.1 * fig["faces_clean"] and fig["strays"] >= 24
     assert_valid_closed(fig)
     assert fig["two_sided_h"] <= 0.3, fig
