@@ -23,7 +23,7 @@ import numpy.typing as npt
 from meshing._typing import FloatArray
 from meshing.reconstruct.field import MLSField
 from meshing.reconstruct.kernels import GAUSS3_T, GAUSS3_W
-from meshing.reconstruct.node import DataError, DataNode
+from meshing.reconstruct.node import DataError, DataNode, finite_rows
 from meshing.reconstruct.tree import SEGMENTS, build_tree
 
 __all__ = ["ContourStack", "Section"]
@@ -39,15 +39,7 @@ _AXES = {"x": (1, 2, 0), "y": (2, 0, 1), "z": (0, 1, 2)}
 
 
 def _loop(points: npt.ArrayLike, where: str) -> FloatArray:
-    try:
-        p = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DataError(where, "must be a list of [x, y] points") from exc
-    if p.ndim != 2 or p.shape[1] != 2:
-        raise DataError(where, f"must be a list of [x, y] points, got shape {p.shape}")
-    bad = np.flatnonzero(~np.isfinite(p).all(axis=1))
-    if bad.size:
-        raise DataError(f"{where}[{bad[0]}]", f"not finite: {p[bad[0]].tolist()}")
+    p = finite_rows(points, 2, where)
     if p.shape[0] >= 2 and np.array_equal(p[0], p[-1]):
         p = p[:-1]  # a repeated first point closes the loop explicitly
     if p.shape[0] < 3:

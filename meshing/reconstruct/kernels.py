@@ -143,15 +143,23 @@ def seg_i2(k1: float, k2: float) -> float:
 
 
 @nb.njit(**_JIT)
-def _segment_w(x0: float, x1: float, a0: float, a1: float, b0: float, b1: float, eps: float):
+def _segment_k(x0, x1, a0, a1, b0, b1, eps):
+    """``K1, K2`` of the segment ``[a, b]`` at ``x``, with ``d = b - a``, ``l^2`` and the cross
+    product ``d x (a - x)`` (the cancellation-free form of ALGORITHM.md section 8)."""
     d0 = b0 - a0
     d1 = b1 - a1
     l2 = d0 * d0 + d1 * d1
     e0 = a0 - x0
     e1 = a1 - x1
-    k1 = (d0 * e0 + d1 * e1) / l2
     cross = d0 * e1 - d1 * e0
+    k1 = (d0 * e0 + d1 * e1) / l2
     k2 = (cross * cross / l2 + eps * eps) / l2
+    return k1, k2, l2, cross, d0, d1
+
+
+@nb.njit(**_JIT)
+def _segment_w(x0: float, x1: float, a0: float, a1: float, b0: float, b1: float, eps: float):
+    k1, k2, l2, _, _, _ = _segment_k(x0, x1, a0, a1, b0, b1, eps)
     return seg_i2(k1, k2) / (l2 * math.sqrt(l2))
 
 
@@ -163,14 +171,7 @@ def segment_weight(x0, x1, a0, a1, b0, b1, eps, grad):
     Gauss sum of the integrand's gradient, ``-2 q^-3 dq/dx`` with ``q = (t + K1)^2 + K2``;
     nearer, a central difference of step ``1e-3 eps``.
     """
-    d0 = b0 - a0
-    d1 = b1 - a1
-    l2 = d0 * d0 + d1 * d1
-    e0 = a0 - x0
-    e1 = a1 - x1
-    k1 = (d0 * e0 + d1 * e1) / l2
-    cross = d0 * e1 - d1 * e0
-    k2 = (cross * cross / l2 + eps * eps) / l2
+    k1, k2, l2, cross, d0, d1 = _segment_k(x0, x1, a0, a1, b0, b1, eps)
     ts = -k1
     dt = -ts if ts < 0.0 else (ts - 1.0 if ts > 1.0 else 0.0)
     rho = math.sqrt(dt * dt + k2)

@@ -7,7 +7,7 @@ import numpy as np
 from meshing._typing import FloatArray
 from meshing.implicit.primitives import Primitive
 
-__all__ = ["DataError", "DataNode", "clip_box"]
+__all__ = ["DataError", "DataNode", "clip_box", "finite_rows"]
 
 LIP_SAMPLES = 4096
 """Samples of the Lipschitz estimate."""
@@ -23,6 +23,22 @@ class DataError(ValueError):
         super().__init__(f"{where}: {message}" if where else message)
         self.where = where
         self.detail = message
+
+
+def finite_rows(values, width: int, where: str) -> FloatArray:
+    """``values`` as a ``(n, width) float`` array of finite numbers, else a DataError naming
+    ``where`` (or the first bad row, ``where[i]``)."""
+    what = "[x, y]" if width == 2 else "[x, y, z]"
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DataError(where, f"must be a list of {what} numbers") from exc
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise DataError(where, f"must be a list of {what} numbers, got shape {arr.shape}")
+    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+    if bad.size:
+        raise DataError(f"{where}[{bad[0]}]", f"not finite: {arr[bad[0]].tolist()}")
+    return arr
 
 
 def clip_box(lo: FloatArray, hi: FloatArray, margin: float) -> tuple[FloatArray, FloatArray]:

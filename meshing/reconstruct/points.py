@@ -13,7 +13,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from meshing.reconstruct.field import MLSField
-from meshing.reconstruct.node import DataError, DataNode, clip_box
+from meshing.reconstruct.node import DataError, DataNode, clip_box, finite_rows
 from meshing.reconstruct.tree import POINTS, build_tree
 
 __all__ = ["PointCloud", "area_weights"]
@@ -47,8 +47,8 @@ class PointCloud(DataNode):
 
     def __init__(self, points, normals, epsilon=None, name=None):
         self.name = name
-        p = _rows(points, "points")
-        nv = _rows(normals, "normals")
+        p = finite_rows(points, 3, "points")
+        nv = finite_rows(normals, 3, "normals")
         if nv.shape[0] != p.shape[0]:
             raise DataError(
                 "normals", f"{nv.shape[0]} normals for {p.shape[0]} points (need one each)"
@@ -76,16 +76,3 @@ class PointCloud(DataNode):
         if grad:
             return self.field.value_grad(x)
         return self.field.value(x), None
-
-
-def _rows(values, what: str) -> npt.NDArray[np.float64]:
-    try:
-        arr = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DataError(what, "must be a list of [x, y, z] numbers") from exc
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise DataError(what, f"must have shape (n, 3), got {arr.shape}")
-    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
-    if bad.size:
-        raise DataError(f"{what}[{bad[0]}]", f"not finite: {arr[bad[0]].tolist()}")
-    return arr

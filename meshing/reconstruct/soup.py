@@ -37,7 +37,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from meshing._typing import FloatArray, IntArray
 from meshing.reconstruct.field import MLSField
 from meshing.reconstruct.kernels import DUNAVANT_BARY, DUNAVANT_W
-from meshing.reconstruct.node import DataError, DataNode, clip_box
+from meshing.reconstruct.node import DataError, DataNode, clip_box, finite_rows
 from meshing.reconstruct.tree import TRIANGLES, build_tree
 
 __all__ = ["TriangleSoup", "repair_soup"]
@@ -66,17 +66,9 @@ _STRAY_BARY = np.array([[0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]])
 
 
 def _check_arrays(vertices: npt.ArrayLike, faces: npt.ArrayLike) -> tuple[FloatArray, IntArray]:
-    try:
-        v = np.asarray(vertices, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DataError("vertices", "must be a list of [x, y, z] numbers") from exc
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise DataError("vertices", f"must have shape (n, 3), got {v.shape}")
+    v = finite_rows(vertices, 3, "vertices")
     if v.shape[0] < 3:
         raise DataError("vertices", f"needs at least 3 vertices, got {v.shape[0]}")
-    bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
-    if bad.size:
-        raise DataError(f"vertices[{bad[0]}]", f"not finite: {v[bad[0]].tolist()}")
     f_raw = np.asarray(faces)
     if f_raw.size == 0:
         raise DataError("faces", "no faces")
