@@ -13,7 +13,8 @@ The reaper (:meth:`JobQueue.reap`, run every ``reaper_interval_s`` by the API an
   RQ's 90 to 810 s;
 - every record not yet ended is checked against RQ: a job RQ gave up on is failed with the cause,
   a job RQ lost is enqueued again, a record whose attempt went silent far beyond the job timeout
-  is failed;
+  is failed, and a job RQ keeps deferred behind a dependency that failed or vanished is failed
+  with ``dependency_failed``;
 - records past retention are deleted with their files.
 """
 
@@ -141,7 +142,9 @@ class JobQueue:
             timeout=s.job_timeout,
             result_ttl=s.rq_result_ttl_s,
             failure_ttl=int(s.retention_s),
-            retry=Retry(max=s.retries) if s.retries > 0 else None,
+            # a re-run after a crash goes to the head of the queue (R1: within seconds, not
+            # behind every job queued since)
+            retry=Retry(max=s.retries, enqueue_at_front=True) if s.retries > 0 else None,
             description=f"mesh job {job_id}",
             pipeline=pipeline,
         )
@@ -182,6 +185,29 @@ class JobQueue:
 
     # the reaper -----------------------------------------------------------------------------
 
+    def _dependency_failed(self, job_id: str) -> bool:
+        """Whether a deferred RQ job waits for a dependency that failed, was stopped or
+        canceled, or is gone (RQ would leave it deferred for ever; RELIABILITY.md R13)."""
+        try:
+            job = Job.fetch(job_id, connection=self.redis, serializer=JSONSerializer)
+        except NoSuchJobError:
+            return False
+        for dep_id in job.dependency_ids:
+            dep_id = dep_id.decode() if isinstance(dep_id, bytes) else str(dep_id)
+            try:
+                dep = Job.fetch(dep_id, connection=self.redis, serializer=JSONSerializer)
+            except NoSuchJobError:
+                return True
+            if dep.get_status() in (JobStatus.FAILED, JobStatus.STOPPED, JobStatus.CANCELED):
+                return True
+        return False
+
+    def _drop_rq_job(self, job_id: str) -> None:
+        try:
+            Job.fetch(job_id, connection=self.redis, serializer=JSONSerializer).cancel()
+        except Exception as exc:  # noqa: BLE001 - the record is the truth
+            log.debug("job %s: RQ cancel: %s", job_id, exc)
+
     def reap(self) -> dict[str, int]:
         """One reaper pass (see the module docstring); returns what it did. Only one process
         at a time does the work; the others return an empty summary."""
@@ -218,7 +244,20 @@ class JobQueue:
                     self._enqueue(job_id)
                     did["requeued"] += 1
                 continue
-            if status in (JobStatus.FAILED, JobStatus.STOPPED, JobStatus.CANCELED):
+            if status == JobStatus.DEFERRED and self._dependency_failed(job_id):
+                ok = self.records.finish(
+                    job_id,
+                    "failed",
+                    attempt=None,
+                    error={
+                        "code": "dependency_failed",
+                        "message": "a step this job waited for failed or vanished",
+                    },
+                )
+                if ok:
+                    self._drop_rq_job(job_id)
+                did["failed"] += int(ok)
+            elif status in (JobStatus.FAILED, JobStatus.STOPPED, JobStatus.CANCELED):
                 if rec.cancel_requested:
                     ok = self.records.finish(
                         job_id,

@@ -36,3 +36,8 @@ def stuck_in_native(job_id: str, rounds: int = 10**12) -> int:
         return 0
     _spin(10)  # compile (or load from the cache) before the long call
     return _spin(rounds)
+
+
+def boom(job_id: str) -> None:
+    """A step that fails (R13: the parent of a dependent job)."""
+    raise RuntimeError(f"step before {job_id} failed")
