@@ -13,7 +13,8 @@ else on an embedded ``redis-server``:
   collecting the figure line each prints;
 - at full size: S1 (schemathesis, ``--cases`` valid and schema-violating cases per operation,
   a random seed), S9 (atheris for ``--fuzz-seconds``), R1/R2 (50 jobs, 5 kills), R6 and R8 (100
-  queued and 2 running jobs, every one run to its end), L1 (``bench/load.py -n 100 -c 100``).
+  queued and 2 running jobs, every one run to its end), L1 (``bench/load.py -n 100 -c 100``,
+  into a file of its own: the load section of RESULTS.md keeps ``bench/load.py``'s own run).
 
 The figures go to stdout, into ``bench/RESULTS.md`` between ``<!-- reliability:start -->`` and
 ``<!-- reliability:end -->`` (``bench/run.py`` and ``bench/load.py`` keep that section), and
@@ -338,9 +339,11 @@ def r8(env: Env) -> str:
     return text
 
 
-def l1() -> str:
+def l1(tmp: Path) -> str:
+    """L1 through ``bench/load.py`` (its own section of RESULTS.md keeps its c=20 run)."""
+    target = tmp / "load.md"
     proc = subprocess.run(
-        [sys.executable, "bench/load.py", "-n", "100", "-c", "100"],
+        [sys.executable, "bench/load.py", "-n", "100", "-c", "100", "--out", str(target)],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -369,8 +372,11 @@ def write(figures: dict[str, str], failed: list[str], args, seconds: float) -> N
         f"{args.cases} schemathesis cases per operation, {args.fuzz_seconds} s of atheris, "
         "R6/R8 with every job run to its end; the other rows are the CI profile's tests."
     )
+    # the heading is inside the markers, so bench/run.py keeps the section whole
     lines = [
         START,
+        "## Reliability and security suite (issue 5)",
+        "",
         head,
         "",
         "| id | scenario | pass criterion | measured | result |",
@@ -389,9 +395,7 @@ def write(figures: dict[str, str], failed: list[str], args, seconds: float) -> N
         before, rest = text.split(START, 1)
         text = before + block + rest.split(END, 1)[1]
     else:
-        text = (
-            text.rstrip("\n") + "\n\n## Reliability and security suite (issue 5)\n\n" + block + "\n"
-        )
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
     out.write_text(text)
     readme = args.readme
     if readme.exists():
@@ -446,7 +450,7 @@ def main() -> int:
                 ("R1", lambda: r1_r2(env)),
                 ("R6", lambda: r6(env)),
                 ("R8", lambda: r8(env)),
-                ("L1", l1),
+                ("L1", lambda: l1(env.tmp)),
             ]
             for sid, run in runs:
                 if sid not in want:
