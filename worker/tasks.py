@@ -306,6 +306,8 @@ def run_job(job_id: str, *, redis: Redis | None = None) -> dict[str, Any]:
             ),
             what=f"job {job_id}: commit",
         )
+        if not ok and artifacts is not None and records.field(job_id, "committed_attempt") == name:
+            ok = True  # the commit went through before a lost connection took its reply
         if not ok:
             log.warning("job %s: attempt %d lost its lease; discarding its files", job_id, attempt)
             store.discard_attempt(rec.tenant, job_id, name)

@@ -118,3 +118,31 @@ def test_two_executions_commit_one_artifact_set(queue, settings, redis_client, s
             assert a[name] == b[name]
     assert all(f.startswith("a2/") for f in files(settings, "acme", twice.id))
     assert not list(settings.results_dir.rglob("*.tmp"))
+
+
+def test_commit_survives_a_lost_reply(queue, settings, redis_client, sample_job, monkeypatch):
+    """The commit's reply is lost (Redis ran the script, then the connection broke): the retry
+    finds the job ended by this very attempt and keeps its files."""
+    from redis.exceptions import ConnectionError as RedisConnectionError
+
+    from worker.records import Records
+
+    rec, _ = queue.submit("acme", sample_job)
+    real = Records.finish
+    calls = []
+
+    def finish_then_drop(self, *args, **kwargs):
+        result = real(self, *args, **kwargs)
+        calls.append(result)
+        if len(calls) == 1:
+            raise RedisConnectionError("connection lost after the write")
+        return result
+
+    monkeypatch.setattr(Records, "finish", finish_then_drop)
+    monkeypatch.setattr(tasks.time, "sleep", lambda s: None)
+    out = tasks.run_job(rec.id, redis=redis_client)
+    assert calls == [True, False]  # written once; the retry found it ended
+    assert out["committed"] is True and out["state"] == "succeeded"
+    got = queue.records.get(rec.id)
+    assert got.state == "succeeded" and files(settings, "acme", rec.id)
+    assert all(f.startswith("a1/") for f in files(settings, "acme", rec.id))
