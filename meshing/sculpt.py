@@ -282,17 +282,25 @@ def _components(n_nodes: int, a: IntArray, b: IntArray) -> IntArray:
     return connected_components(g, directed=False)[1]
 
 
-def nonmanifold_vertex_fans(tets: IntArray, n_points: int) -> list[list[IntArray]]:
+def _boundary(tets: IntArray, n_points: int) -> tuple[IntArray, IntArray]:
+    """Oriented boundary faces ``(k, 3)`` of the tets and the tet owning each ``(k,)``."""
+    from meshing.delaunay import boundary_face_mask, oriented_boundary_faces
+
+    return oriented_boundary_faces(tets, boundary_face_mask(tets, n_points))
+
+
+def nonmanifold_vertex_fans(
+    tets: IntArray, n_points: int, boundary: tuple[IntArray, IntArray] | None = None
+) -> list[list[IntArray]]:
     """The boundary fans of vertices where the boundary surface is pinched.
 
     Around a manifold boundary vertex the boundary faces form one fan (a disc). Two faces of a
     vertex belong to one fan when they share a boundary edge through it.
 
+    boundary : the result of ``_boundary(tets, n_points)`` when the caller has it
     returns : for each pinched vertex, its fans as arrays of the tets that own their faces
     """
-    from meshing.delaunay import boundary_face_mask, oriented_boundary_faces
-
-    faces, owner = oriented_boundary_faces(tets, boundary_face_mask(tets, n_points))
+    faces, owner = boundary if boundary is not None else _boundary(tets, n_points)
     k = len(faces)
     if k == 0:
         return []
@@ -325,14 +333,15 @@ def nonmanifold_vertex_fans(tets: IntArray, n_points: int) -> list[list[IntArray
     return out
 
 
-def nonmanifold_edge_fans(tets: IntArray, n_points: int) -> list[list[IntArray]]:
+def nonmanifold_edge_fans(
+    tets: IntArray, n_points: int, boundary: tuple[IntArray, IntArray] | None = None
+) -> list[list[IntArray]]:
     """The tet fans around boundary edges shared by more than two boundary faces.
 
+    boundary : the result of ``_boundary(tets, n_points)`` when the caller has it
     returns : for each such edge, the list of its fans (arrays of tet indices)
     """
-    from meshing.delaunay import boundary_face_mask, oriented_boundary_faces
-
-    faces, _ = oriented_boundary_faces(tets, boundary_face_mask(tets, n_points))
+    faces, _ = boundary if boundary is not None else _boundary(tets, n_points)
     e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     key, counts = np.unique(e[:, 0] * n_points + e[:, 1], return_counts=True)
     out = []
@@ -360,9 +369,10 @@ def repair_manifold(points: FloatArray, tets: IntArray, max_rounds: int = 8) -> 
     """
     for _ in range(max_rounds):
         n = len(points)
-        groups = nonmanifold_edge_fans(tets, n)
+        bnd = _boundary(tets, n)
+        groups = nonmanifold_edge_fans(tets, n, bnd)
         if not groups:
-            groups = nonmanifold_vertex_fans(tets, n)
+            groups = nonmanifold_vertex_fans(tets, n, bnd)
         if not groups:
             break
         vol = _tet_volumes(points, tets)
