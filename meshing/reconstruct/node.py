@@ -9,6 +9,9 @@ from meshing.implicit.primitives import Primitive
 
 __all__ = ["DataError", "DataNode", "clip_box", "finite_rows"]
 
+MAX_COORDINATE = 1e100
+"""Largest magnitude of a data coordinate: the weights use fourth powers of distances."""
+
 LIP_SAMPLES = 4096
 """Samples of the Lipschitz estimate."""
 
@@ -38,6 +41,12 @@ def finite_rows(values, width: int, where: str) -> FloatArray:
     bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
     if bad.size:
         raise DataError(f"{where}[{bad[0]}]", f"not finite: {arr[bad[0]].tolist()}")
+    huge = np.flatnonzero((np.abs(arr) > MAX_COORDINATE).any(axis=1))
+    if huge.size:
+        raise DataError(
+            f"{where}[{huge[0]}]",
+            f"out of range (|value| > {MAX_COORDINATE:g}): {arr[huge[0]].tolist()}",
+        )
     return arr
 
 

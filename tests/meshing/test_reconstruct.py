@@ -335,6 +335,7 @@ def test_soup_errors_name_the_face_or_vertex():
         ({"vertices": [[0, 0, 0]] * 4, "faces": [[0, 1, 2]]}, "domain.vertices"),
         ({"vertices": v[:3] + [[0, float("nan"), 0]], "faces": [[0, 1, 2]]}, "domain.vertices[3]"),
         ({"vertices": v, "faces": [[0, 0, 1]]}, "domain.faces"),
+        ({"vertices": v[:3] + [[1e200, 0, 0]], "faces": [[0, 1, 3]]}, "domain.vertices[3]"),
     ]
     for fields, where in cases:
         with pytest.raises(SpecError) as err:
