@@ -11,10 +11,11 @@ else on an embedded ``redis-server``:
 
 - the CI profile's tests of ``tests/reliability`` (S2-S7, S12-S14, S16-S18, L1, R9, R10, R13),
   collecting the figure line each prints;
-- at full size: S1 (schemathesis, ``--cases`` valid and schema-violating cases per operation,
-  a random seed), S9 (atheris for ``--fuzz-seconds``), R1/R2 (50 jobs, 5 kills), R6 and R8 (100
-  queued and 2 running jobs, every one run to its end), L1 (``bench/load.py -n 100 -c 100``,
-  into a file of its own: the load section of RESULTS.md keeps ``bench/load.py``'s own run).
+- at full size: S1 (schemathesis, ``--cases`` cases per operation, valid and
+  schema-violating, plus ``--negative-cases`` schema-violating job descriptions, a random
+  seed), S9 (atheris for ``--fuzz-seconds``), R1/R2 (50 jobs, 5 kills), R6 and R8 (100 queued
+  and 2 running jobs, every one run to its end), L1 (``bench/load.py -n 100 -c 100``, into a
+  file of its own: the load section of RESULTS.md keeps ``bench/load.py``'s own run).
 
 The figures go to stdout, into ``bench/RESULTS.md`` between ``<!-- reliability:start -->`` and
 ``<!-- reliability:end -->`` (``bench/run.py`` and ``bench/load.py`` keep that section), and
@@ -369,7 +370,8 @@ def write(figures: dict[str, str], failed: list[str], args, seconds: float) -> N
         f"Reliability and security suite (`python bench/reliability.py`, "
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores, "
         f"load average {load:.1f} at the end, {seconds / 60:.0f} min): full profile with "
-        f"{args.cases} schemathesis cases per operation, {args.fuzz_seconds} s of atheris, "
+        f"{args.cases} schemathesis cases per operation (+ {args.negative_cases} violating job "
+        f"descriptions), {args.fuzz_seconds} s of atheris, "
         "R6/R8 with every job run to its end; the other rows are the CI profile's tests."
     )
     # the heading is inside the markers, so bench/run.py keeps the section whole
@@ -419,6 +421,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", help="scenario ids (default: all)")
     ap.add_argument("--cases", type=int, default=1000, help="schemathesis cases per operation")
+    ap.add_argument(
+        "--negative-cases",
+        type=int,
+        default=200,
+        help="schema-violating job descriptions per operation (1000 ran over 15 minutes)",
+    )
     ap.add_argument("--fuzz-seconds", type=int, default=600)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "RESULTS.md")
     ap.add_argument("--readme", type=Path, default=ROOT / "README.md")
@@ -445,7 +453,7 @@ def main() -> int:
                 if code != 0:
                     failed.append("CI")
             runs = [
-                ("S1", lambda: s1(env, args.cases, args.cases)),
+                ("S1", lambda: s1(env, args.cases, args.negative_cases)),
                 ("S9", lambda: s9(args.fuzz_seconds)),
                 ("R1", lambda: r1_r2(env)),
                 ("R6", lambda: r6(env)),

@@ -123,7 +123,7 @@ def _run(config: Path, url: str, report: Path, extra: list[str], seed: int | Non
     if seed is not None:
         cmd += ["--seed", str(seed)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600, cwd=config.parent)
-    doc = json.loads(report.read_text()) if report.exists() else {}
+    doc = json.loads(report.read_text()) if report.exists() and report.stat().st_size else {}
     out = proc.stdout + proc.stderr
     return {
         "cases": int((doc.get("test_cases") or {}).get("generated", 0)),
