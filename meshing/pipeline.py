@@ -262,7 +262,11 @@ def generate(
     est = preflight(job, max_vertices=max_vertices, implicit=f)
     sizing = sizing_from_spec(job.sizing)
     lo, hi = (np.asarray(b, dtype=np.float64) for b in est.bounds)
-    chi_target, chi_consistent = estimate_chi(f, lo, hi, sizing.h_min)
+    # data nodes cost 10-25 us per evaluation: their voxel estimate runs at h/2 and h/4
+    costly = any(leaf.type in DATA_TYPES for leaf in f.leaves)
+    chi_target, chi_consistent = estimate_chi(
+        f, lo, hi, sizing.h_min, fine=0.25 if costly else 0.125
+    )
     if not chi_consistent:
         log.warning("the voxel Euler characteristic estimate is not stable; using %d", chi_target)
     t_seed = time.perf_counter() - t0

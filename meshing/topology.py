@@ -143,8 +143,10 @@ def estimate_chi(
     hi: npt.ArrayLike,
     h: float,
     max_cells: int = MAX_CELLS,
+    fine: float = 1.0 / 8.0,
 ) -> tuple[int, bool]:
-    """Euler characteristic of ``{u < 0}`` at spacings ``h/4`` and ``h/8``.
+    """Euler characteristic of ``{u < 0}`` at spacings ``2 fine h`` and ``fine h`` (default
+    ``h/4`` and ``h/8``; the pipeline uses ``h/2`` and ``h/4`` for costly data nodes).
 
     When the two grids together would exceed ``max_cells`` cells, both spacings are coarsened
     by the same factor (keeping their ratio 2) and a warning says so.
@@ -158,7 +160,7 @@ def estimate_chi(
     """
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
-    fine = h / 8.0
+    fine = h * fine
     cells = float(np.prod(np.ceil((hi - lo) / fine))) * (1.0 + 1.0 / 8.0)
     if cells > max_cells:
         coarsened = fine * (cells / max_cells) ** (1.0 / 3.0)
