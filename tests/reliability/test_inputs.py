@@ -305,6 +305,10 @@ def test_s4_more_primitives(api):
             r = c.post("/v1/jobs", json={**SAMPLE, "domain": node})
             assert r.status_code == 422 and r.json()["code"] == "invalid_spec", (node, r.text)
             assert r.json()["errors"][0]["path"].startswith("domain"), r.json()
+    print(
+        "S4: 14 zero/negative sizes, empty bounds, h <= 0 in a CSG job and 7 bad primitives: "
+        "100 % 422 invalid_spec naming the path"
+    )
 
 
 def test_s5_too_fine_h_is_refused_fast_and_not_enqueued(api):

@@ -114,6 +114,10 @@ def test_active_job_quota_is_atomic_and_freed(make_api):
         assert c.post("/v1/jobs", json=SAMPLE).status_code == 429
     with api.client("globex") as c:
         assert c.post("/v1/jobs", json=SAMPLE).status_code == 202
+    print(
+        "S18: 20 concurrent submissions at a quota of 5 active jobs: 5 accepted, 15 x 429 "
+        "quota with Retry-After; a canceled job frees its place; another tenant unaffected"
+    )
 
 
 def test_stored_bytes_quota_freed_by_delete_and_expiry(make_api, redis_client):
@@ -139,6 +143,9 @@ def test_stored_bytes_quota_freed_by_delete_and_expiry(make_api, redis_client):
         expired = q.records.expire_due(time.time() + q.settings.retention_s + 10)
         assert ("acme", ids[1]) in expired
         assert q.limits.stored_bytes("acme") == 0
+    print(
+        "S18: stored-bytes quota of 1 MiB: 429 quota at 1.2 MB, freed once by delete and by expiry"
+    )
 
 
 def test_stored_bytes_match_committed_files(settings, redis_client):
