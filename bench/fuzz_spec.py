@@ -2,7 +2,7 @@
 
 Usage::
 
-    python bench/fuzz_spec.py -max_total_time=600 -timeout=1     # the nightly figure
+    python bench/fuzz_spec.py -max_total_time=600 -timeout=1 -rss_limit_mb=10240   # nightly
     python bench/fuzz_spec.py -runs=2000                          # a quick look
 
 Each input is JSON text as a client would POST it; the seed corpus is ``examples/*.json``

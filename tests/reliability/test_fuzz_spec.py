@@ -12,9 +12,11 @@ from tests.svc_helpers import ROOT
 
 
 def run_fuzzer(seconds: int) -> dict:
-    """``bench/fuzz_spec.py`` for ``seconds``: exit status, runs, seconds, output tail."""
+    """``bench/fuzz_spec.py`` for ``seconds``: exit status, runs, seconds, output tail. The
+    fuzzing process grows by about 10 KB per input (7 GB after 10 minutes), so the RSS limit
+    is 10 GiB."""
     cmd = [sys.executable, str(ROOT / "bench" / "fuzz_spec.py"), f"-max_total_time={seconds}"]
-    cmd += ["-timeout=1", "-rss_limit_mb=4096"]
+    cmd += ["-timeout=1", "-rss_limit_mb=10240"]
     # libFuzzer writes a crashing input as crash-<sha1> into the working directory
     proc = subprocess.run(
         cmd, capture_output=True, text=True, timeout=seconds + 120, cwd=tempfile.gettempdir()
