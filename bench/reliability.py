@@ -330,7 +330,8 @@ def r8(env: Env) -> str:
     got = serve_restart(env.tmp / "r8", n_queued=100, n_running=2)
     text = (
         f"{got['survived']}/100 queued survived, the API answered {got['restart_s']:.1f} s after "
-        f"the restart, workers resumed {got['resumed_after_s']:.1f} s later, "
+        f"the restart, a worker was ready {got['workers_ready_s']:.1f} s later, the workers "
+        f"resumed {got['resumed_after_s']:.1f} s after that, "
         f"{got['succeeded']}/102 succeeded, orphaned redis-server: "
         f"{'yes' if got['orphan_redis'] else 'no'}"
     )

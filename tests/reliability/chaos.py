@@ -291,7 +291,11 @@ def serve_restart(
         t_start = time.time()
         proc = start_serve(env, port, workers=n_running)
         wait_ready(url, proc, workers=False)
-        t_up = time.time()  # the API answers: its embedded Redis is back
+        t_api = time.time()  # the API answers: its embedded Redis is back
+        wait_ready(url, proc)
+        # a worker is registered (its warm-up, which takes from 2 to 30 s with the machine's
+        # load, is behind it): from here the workers must resume within seconds
+        t_up = time.time()
         with httpx.Client(base_url=url, timeout=30) as c:
             states = [c.get(f"/v1/jobs/{i}") for i in running + queued]
             survived = sum(r.status_code == 200 for r in states[n_running:])
@@ -333,7 +337,8 @@ def serve_restart(
             "running": n_running,
             "survived": survived,
             "resumed_after_s": first_t - t_up,
-            "restart_s": t_up - t_start,
+            "restart_s": t_api - t_start,
+            "workers_ready_s": t_up - t_api,
             "succeeded": sum(d["state"] == "succeeded" for d in docs),
             "canceled": sum(d["state"] == "canceled" for d in docs),
             "orphan_redis": alive(redis_child),
