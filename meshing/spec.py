@@ -521,6 +521,19 @@ def _raw_children(raw: dict[str, Any], path: str) -> list[tuple[Any, str]]:
     return found
 
 
+_DATA_ARRAYS = {"points": ("points", "normals"), "soup": ("vertices", "faces")}
+
+
+def _check_data_lengths(node: dict[str, Any], path: str) -> None:
+    """Refuse over-long data arrays by their length, before their items are validated (a
+    600,000-vertex soup is refused in milliseconds instead of after item-by-item checks)."""
+    for key in _DATA_ARRAYS.get(node.get("type"), ()):
+        value = node.get(key)
+        if isinstance(value, list) and len(value) > MAX_DATA_ITEMS:
+            message = f"must have at most {MAX_DATA_ITEMS} items (got {len(value)})"
+            raise SpecError(f"{path}.{key}: {message}", errors=[(f"{path}.{key}", message)])
+
+
 def _check_limits(raw: Any) -> None:
     """Reject trees deeper than MAX_DEPTH or larger than MAX_NODES, iteratively, on raw data."""
     if not isinstance(raw, dict):
@@ -545,6 +558,7 @@ def _check_limits(raw: Any) -> None:
                 message = f"node tree deeper than {MAX_DEPTH} levels"
                 raise SpecError(f"{path}: {message}", errors=[(path, message)], code="too_deep")
             count += 1
+            _check_data_lengths(node, path)
             if count > MAX_NODES:
                 message = f"more than {MAX_NODES} nodes (domain and sizing regions together)"
                 raise SpecError(

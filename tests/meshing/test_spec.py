@@ -507,3 +507,16 @@ def test_reexports_of_pipeline_and_io():
     from meshing.pipeline import generate as pipeline_generate
 
     assert (generate, MeshResult, write_mesh) == (pipeline_generate, PipelineResult, io_write_mesh)
+
+
+def test_over_long_data_arrays_are_refused_by_their_length_first():
+    from meshing.spec import MAX_DATA_ITEMS
+
+    vertices = [[0, 0, 0]] * (MAX_DATA_ITEMS + 1)
+    vertices[5] = "not a vertex"  # never looked at: the length alone decides
+    doc = job({"type": "soup", "vertices": vertices, "faces": [[0, 1, 2]]})
+    with pytest.raises(SpecError) as err:
+        parse_job(doc)
+    assert err.value.errors == [
+        ("domain.vertices", f"must have at most {MAX_DATA_ITEMS} items (got {MAX_DATA_ITEMS + 1})")
+    ]
