@@ -13,22 +13,22 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
-MEDIUM = {
-    "version": 1,
-    "domain": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "name": "ball"},
-    "sizing": {"h": 0.18},
-    "options": {"max_iterations": 60},
-    "outputs": ["vtu"],
-}
+
+def sphere_job(h: float, max_iterations: int) -> dict:
+    """The unit ball at size ``h``, at most ``max_iterations`` iterations, VTU out."""
+    return {
+        "version": 1,
+        "domain": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "name": "ball"},
+        "sizing": {"h": h},
+        "options": {"max_iterations": max_iterations},
+        "outputs": ["vtu"],
+    }
+
+
+MEDIUM = sphere_job(0.18, 60)
 """A job of a few seconds with many progress events."""
 
-LONG = {
-    "version": 1,
-    "domain": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "name": "ball"},
-    "sizing": {"h": 0.1},
-    "options": {"max_iterations": 2000},
-    "outputs": ["vtu"],
-}
+LONG = sphere_job(0.1, 2000)
 """A job of a minute or more, for cancel and kill tests."""
 
 

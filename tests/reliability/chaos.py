@@ -24,26 +24,14 @@ import httpx
 from redis import Redis
 
 from tests.conftest import SAMPLE
-from tests.svc_helpers import alive, children, wait_for
+from tests.svc_helpers import alive, children, sphere_job, wait_for
 from worker.jobs import JobQueue
 
-RUNNING_JOB = {
-    "version": 1,
-    "domain": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "name": "ball"},
-    "sizing": {"h": 0.14},
-    "options": {"max_iterations": 100},
-    "outputs": ["vtu"],
-}
+RUNNING_JOB = sphere_job(0.14, 100)
 """A job of several seconds, to be running when a fault hits."""
 
 
-STORM_JOB = {
-    "version": 1,
-    "domain": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "name": "ball"},
-    "sizing": {"h": 0.3},
-    "options": {"max_iterations": 40},
-    "outputs": ["vtu"],
-}
+STORM_JOB = sphere_job(0.3, 40)
 """A job of about a second (the storm's 50)."""
 
 
