@@ -527,7 +527,8 @@ _DATA_ARRAYS = {"points": ("points", "normals"), "soup": ("vertices", "faces")}
 def _check_data_lengths(node: dict[str, Any], path: str) -> None:
     """Refuse over-long data arrays by their length, before their items are validated (a
     600,000-vertex soup is refused in milliseconds instead of after item-by-item checks)."""
-    for key in _DATA_ARRAYS.get(node.get("type"), ()):
+    node_type = node.get("type")
+    for key in _DATA_ARRAYS.get(node_type, ()) if isinstance(node_type, str) else ():
         value = node.get(key)
         if isinstance(value, list) and len(value) > MAX_DATA_ITEMS:
             message = f"must have at most {MAX_DATA_ITEMS} items (got {len(value)})"

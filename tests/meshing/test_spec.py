@@ -520,3 +520,10 @@ def test_over_long_data_arrays_are_refused_by_their_length_first():
     assert err.value.errors == [
         ("domain.vertices", f"must have at most {MAX_DATA_ITEMS} items (got {MAX_DATA_ITEMS + 1})")
     ]
+
+
+@pytest.mark.parametrize("bad_type", [[], {"x": 1}, 3, None, True])
+def test_unhashable_or_odd_type_tags_are_invalid_not_crashes(bad_type):
+    with pytest.raises(SpecError) as err:
+        parse_job(job({"type": bad_type, "points": []}))
+    assert err.value.errors[0][0].startswith("domain")
