@@ -23,7 +23,7 @@ import numpy.typing as npt
 from meshing._typing import FloatArray
 from meshing.reconstruct.field import MLSField
 from meshing.reconstruct.kernels import GAUSS3_T, GAUSS3_W
-from meshing.reconstruct.node import DataError, DataNode, finite_rows
+from meshing.reconstruct.node import DataError, DataNode, clip_box, finite_rows, sample_rows
 from meshing.reconstruct.tree import SEGMENTS, build_tree
 
 __all__ = ["ContourStack", "Section"]
@@ -152,20 +152,19 @@ class ContourStack(DataNode):
             self.vprime = np.zeros((len(self.sections) - 1, 2))
         # clip box: the sections' in-plane box, swept along the field, grown by a margin; the
         # planes of the first and last section cap the stack
-        ends = [(s.lo, s.hi) for s in self.sections]
-        lo2 = np.min([e[0] for e in ends], axis=0)
-        hi2 = np.max([e[1] for e in ends], axis=0)
-        span = float(np.linalg.norm(hi2 - lo2))
-        margin = max(3.0 * max(s.eps for s in self.sections), 0.05 * span)
+        lo2, hi2 = clip_box(
+            np.min([s.lo for s in self.sections], axis=0),
+            np.max([s.hi for s in self.sections], axis=0),
+            self.epsilon,
+        )
         lo, hi = np.empty(3), np.empty(3)
         i0, i1, it = self._ix
-        lo[[i0, i1]] = lo2 - margin
-        hi[[i0, i1]] = hi2 + margin
+        lo[[i0, i1]], hi[[i0, i1]] = lo2, hi2
         lo[it], hi[it] = self.z[0], self.z[-1]
         self.lo, self.hi = lo, hi
-        self.samples = np.concatenate(
-            [self._to_global(s.points, s.z) for s in self.sections], axis=0
-        )[:: max(1, sum(s.points.shape[0] for s in self.sections) // 20_000)]
+        self.samples = sample_rows(
+            np.concatenate([self._to_global(s.points, s.z) for s in self.sections], axis=0)
+        )
 
     def _to_global(self, p2: FloatArray, z: float) -> FloatArray:
         out = np.empty((p2.shape[0], 3))

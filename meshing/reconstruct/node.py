@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 from meshing._typing import FloatArray
-from meshing.implicit.primitives import Primitive
+from meshing.implicit.primitives import Box, Primitive
 
-__all__ = ["DataError", "DataNode", "clip_box", "finite_rows"]
+__all__ = ["DataError", "DataNode", "clip_box", "finite_rows", "sample_rows"]
+
+MAX_SAMPLES = 20_000
+"""At most this many input points are kept for :meth:`DataNode.data_distance`."""
 
 MAX_COORDINATE = 1e100
 """Largest magnitude of a data coordinate: the weights use fourth powers of distances."""
@@ -50,9 +55,17 @@ def finite_rows(values, width: int, where: str) -> FloatArray:
     return arr
 
 
-def clip_box(lo: FloatArray, hi: FloatArray, margin: float) -> tuple[FloatArray, FloatArray]:
-    """The data box ``[lo, hi]`` grown by ``margin`` on every side."""
-    return np.asarray(lo, float) - margin, np.asarray(hi, float) + margin
+def clip_box(lo: FloatArray, hi: FloatArray, eps: float) -> tuple[FloatArray, FloatArray]:
+    """The data box ``[lo, hi]`` (any dimension) grown on every side by the margin
+    ``max(3 eps, 0.05 |hi - lo|)``, which keeps it clear of the zero level of a closed body."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    margin = max(3.0 * eps, 0.05 * float(np.linalg.norm(hi - lo)))
+    return lo - margin, hi + margin
+
+
+def sample_rows(points: FloatArray) -> FloatArray:
+    """Every k-th row of ``points (n, 3)``, at most about MAX_SAMPLES of them."""
+    return points[:: max(1, points.shape[0] // MAX_SAMPLES)]
 
 
 class DataNode(Primitive):
@@ -62,7 +75,8 @@ class DataNode(Primitive):
     extends to infinity); its intersection with the clip box is. Where the data describe a closed
     body the box lies at least ``margin`` away from the zero level and is never active.
     Subclasses set ``self.lo, self.hi`` (the clip box), ``self.samples (k, 3)`` (the input points,
-    for :meth:`data_distance`) and implement ``_field(x, grad)``.
+    for :meth:`data_distance`) and either ``self.field`` (an MLSField in 3-D) or their own
+    ``_field(x, grad)``.
     """
 
     type = "data"
@@ -72,8 +86,15 @@ class DataNode(Primitive):
     samples: FloatArray
 
     def _field(self, x: FloatArray, grad: bool):
-        """``u (n,)`` and, when ``grad``, ``g (n, 3)`` of the reconstructed field."""
-        raise NotImplementedError
+        """``u (n,)`` and, when ``grad``, ``g (n, 3)`` (else None) of the reconstructed field."""
+        if grad:
+            return self.field.value_grad(x)
+        return self.field.value(x), None
+
+    @cached_property
+    def clip(self) -> Box:
+        """The clip box ``[lo, hi]`` as a box primitive (its three pieces)."""
+        return Box(0.5 * (self.lo + self.hi), self.hi - self.lo)
 
     def bounds(self):
         return self.lo.copy(), self.hi.copy()
@@ -91,26 +112,15 @@ class DataNode(Primitive):
             self._lip = max(1.0, 2.0 * float(np.max(np.linalg.norm(g, axis=1))))
         return self._lip
 
-    def _box(self, x: FloatArray) -> FloatArray:
-        c = 0.5 * (self.lo + self.hi)
-        return np.abs(x - c) - 0.5 * (self.hi - self.lo)
-
     def _value(self, x: FloatArray) -> FloatArray:
         u = self._field(x, False)[0]
-        return np.maximum(u, self._box(x).max(axis=1))
+        return np.maximum(u, self.clip._value(x))
 
     def _pieces(self, x: FloatArray):
         u, g = self._field(x, True)
-        n = x.shape[0]
-        vals = np.empty((n, 4))
-        grads = np.zeros((n, 4, 3))
-        vals[:, 0] = u
-        grads[:, 0] = g
-        c = 0.5 * (self.lo + self.hi)
-        vals[:, 1:] = self._box(x)
-        sign = np.where(x >= c, 1.0, -1.0)
-        for k in range(3):
-            grads[:, k + 1, k] = sign[:, k]
+        box_vals, box_grads = self.clip._pieces(x)
+        vals = np.concatenate([u[:, None], box_vals], axis=1)
+        grads = np.concatenate([g[:, None, :], box_grads], axis=1)
         return vals, grads
 
     def data_distance(self) -> dict[str, float | int]:

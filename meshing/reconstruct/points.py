@@ -13,7 +13,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from meshing.reconstruct.field import MLSField
-from meshing.reconstruct.node import DataError, DataNode, clip_box, finite_rows
+from meshing.reconstruct.node import DataError, DataNode, clip_box, finite_rows, sample_rows
 from meshing.reconstruct.tree import POINTS, build_tree
 
 __all__ = ["PointCloud", "area_weights"]
@@ -68,11 +68,6 @@ class PointCloud(DataNode):
         self.field = MLSField(build_tree(POINTS, p[:, None, :], nv / length[:, None], a), eps)
         self.field.set_mean(p, a)
         self.epsilon = eps
-        self.lo, self.hi = clip_box(lo, hi, max(3.0 * eps, 0.05 * diam))
-        self.samples = p[:: max(1, p.shape[0] // 20_000)]
+        self.lo, self.hi = clip_box(lo, hi, eps)
+        self.samples = sample_rows(p)
         self.points = p
-
-    def _field(self, x, grad):
-        if grad:
-            return self.field.value_grad(x)
-        return self.field.value(x), None

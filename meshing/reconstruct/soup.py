@@ -37,7 +37,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from meshing._typing import FloatArray, IntArray
 from meshing.reconstruct.field import MLSField
 from meshing.reconstruct.kernels import DUNAVANT_BARY, DUNAVANT_W
-from meshing.reconstruct.node import DataError, DataNode, clip_box, finite_rows
+from meshing.reconstruct.node import DataError, DataNode, clip_box, finite_rows, sample_rows
 from meshing.reconstruct.tree import TRIANGLES, build_tree
 
 __all__ = ["TriangleSoup", "repair_soup"]
@@ -286,12 +286,7 @@ class TriangleSoup(DataNode):
         weights = (area[:, None] * DUNAVANT_W[None, :]).ravel()
         self.field.set_mean(quad, weights)
         self.epsilon = eps
-        self.lo, self.hi = clip_box(lo, hi, max(3.0 * eps, 0.05 * diam))
+        self.lo, self.hi = clip_box(lo, hi, eps)
         used = np.unique(f)
-        self.samples = v[used][:: max(1, used.size // 20_000)]
+        self.samples = sample_rows(v[used])
         self.vertices, self.faces = v, f
-
-    def _field(self, x, grad):
-        if grad:
-            return self.field.value_grad(x)
-        return self.field.value(x), None
