@@ -70,6 +70,7 @@ __all__ = [
     "Translate",
     "Twist",
     "Union",
+    "iter_node_paths",
     "iter_nodes",
     "job_schema",
     "node_children",
@@ -503,11 +504,22 @@ def node_children(node: _Node) -> list[_Node]:
 
 def iter_nodes(node: _Node) -> Iterator[_Node]:
     """All nodes of the tree under ``node`` in pre-order, without recursion."""
-    stack = [node]
+    return (n for _, n in iter_node_paths(node))
+
+
+def iter_node_paths(node: _Node, path: str = "domain") -> Iterator[tuple[str, _Node]]:
+    """``(JSON path, node)`` of every node under ``node`` (at ``path``), in pre-order."""
+    stack = [(path, node)]
     while stack:
-        current = stack.pop()
-        yield current
-        stack.extend(reversed(node_children(current)))
+        where, current = stack.pop()
+        yield where, current
+        if getattr(current, "children", None) is not None:
+            kids = [(f"{where}.children[{i}]", c) for i, c in enumerate(current.children)]
+        elif getattr(current, "child", None) is not None:
+            kids = [(f"{where}.child", current.child)]
+        else:
+            kids = []
+        stack.extend(reversed(kids))
 
 
 def _raw_children(raw: dict[str, Any], path: str) -> list[tuple[Any, str]]:

@@ -209,20 +209,16 @@ def _decode_token(token: str) -> tuple[float, str]:
 
 def _file_nodes(job: Any) -> list[tuple[str, Any]]:
     """``(JSON path, node)`` of every ``file`` node of the domain and the sizing regions."""
+    from meshing.spec import iter_node_paths
+
     roots = [("domain", job.domain)]
     roots += [(f"sizing.fields[{i}].region", f.region) for i, f in enumerate(job.sizing.fields)]
-    found = []
-    stack = list(reversed(roots))
-    while stack:
-        path, node = stack.pop()
-        if node.type == "file":
-            found.append((path, node))
-        kids = getattr(node, "children", None)
-        if kids is not None:
-            stack.extend((f"{path}.children[{i}]", c) for i, c in reversed(list(enumerate(kids))))
-        elif getattr(node, "child", None) is not None:
-            stack.append((f"{path}.child", node.child))
-    return found
+    return [
+        (path, node)
+        for root_path, root in roots
+        for path, node in iter_node_paths(root, root_path)
+        if node.type == "file"
+    ]
 
 
 def _spec_problem(exc) -> Problem:
