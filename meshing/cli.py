@@ -98,30 +98,26 @@ DATA_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".xyz")
 ``sections`` and no ``domain``)."""
 
 
-def _read_job(path: Path) -> MeshJob:
-    from meshing.spec import parse_job
+def _read_job(path: Path, *, data_ok: bool = False) -> MeshJob | None:
+    """The job in ``path``; with ``data_ok``, None when the file holds data instead (a geometry
+    file by its extension, or JSON with contour ``sections`` and no ``domain``)."""
+    from meshing.spec import _load_json, parse_job
 
+    suffix = path.suffix.lower()
+    if data_ok and suffix in DATA_SUFFIXES:
+        return None
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from exc
-    return parse_job(data)
-
-
-def _is_data_file(path: Path) -> bool:
-    """A geometry file rather than a job description."""
-    suffix = path.suffix.lower()
-    if suffix in DATA_SUFFIXES:
-        return True
-    if suffix != ".json":
-        return False
-    try:
-        doc = json.loads(path.read_bytes())
-    except (OSError, ValueError, RecursionError):
-        return False  # _read_job reports it
-    return isinstance(doc, list) or (
+    if not (data_ok and suffix == ".json"):
+        return parse_job(data)
+    doc = _load_json(data)  # parsed once, whichever it holds
+    if isinstance(doc, list) or (
         isinstance(doc, dict) and "sections" in doc and "domain" not in doc
-    )
+    ):
+        return None
+    return parse_job(doc)
 
 
 def _data_job(path: Path, h: float | None, epsilon: float | None) -> MeshJob:
@@ -322,13 +318,13 @@ def mesh(
     the same stem.
     """
     started = time.perf_counter()
-    if _is_data_file(spec):
+    job = _read_job(spec, data_ok=True)
+    if job is None:
         job = _data_job(spec, size, epsilon)
         size = None
         if output is None:
             output = Path(spec.stem + ".vtu")
     else:
-        job = _read_job(spec)
         if epsilon is not None:
             raise InputError("--epsilon applies to data files; set `epsilon` in the job")
         if output is None:
