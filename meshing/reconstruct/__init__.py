@@ -77,10 +77,10 @@ def _from_file(node: Any, path: str, name: str | None) -> DataNode:
         raise DataError("", "give exactly one of `upload` and `path`")
     if upload is not None:
         try:
-            file_path = resolve_upload(upload)
-        except DataError as exc:
-            raise DataError("upload", exc.detail) from None
-        data = read_data_file(file_path, as_, name=upload)
+            data = read_data_file(resolve_upload(upload), as_, name=upload)
+        except DataError as exc:  # the reader names `path`: the user gave `upload`
+            where = "upload" if exc.where == "path" else exc.where
+            raise DataError(where, exc.detail) from None
     else:
         data = read_data_file(local, as_)
     kind = data.pop("kind")

@@ -409,6 +409,13 @@ def test_bad_files_get_clear_errors(tmp_path):
     with pytest.raises(SpecError) as err:
         compile_domain({"type": "file", "upload": "up_" + "0" * 24}, "domain")
     assert err.value.errors[0][0] == "domain.upload"
+    # an upload that is no mesh is named by its upload id and the `upload` field
+    from meshing.reconstruct import use_uploads
+
+    with use_uploads(lambda _id: junk), pytest.raises(SpecError) as err:
+        compile_domain({"type": "file", "upload": "up_" + "1" * 24}, "domain")
+    assert err.value.errors[0][0] == "domain.upload"
+    assert "not a readable STL" in str(err.value) and "up_111" in str(err.value)
 
 
 def test_job_document_accepts_data_nodes_inside_booleans():
