@@ -198,7 +198,7 @@ def _data_report(f) -> list[dict[str, Any]]:
         entry: dict[str, Any] = {
             "name": leaf.name,
             "type": leaf.type,
-            "epsilon": node.epsilon if hasattr(node, "epsilon") else None,
+            "epsilon": node.epsilon,
             "distance_to_data": node.data_distance(),
         }
         if getattr(node, "repair_stats", None):

@@ -34,10 +34,6 @@ class MLSField:
         self.theta = float(theta)
         self.ubar = 0.0
 
-    @property
-    def dim(self) -> int:
-        return self.tree.dim
-
     def raw(self, x: FloatArray) -> FloatArray:
         """``u_eps (n,)`` at ``x (n, D)``, before the mean is subtracted."""
         n, d, _, _ = self.tree.mls(x, self.eps, grad=False, theta=self.theta)

@@ -74,9 +74,9 @@ class DataNode(Primitive):
     The field alone need not be bounded (an open sheet of triangles has a negative side that
     extends to infinity); its intersection with the clip box is. Where the data describe a closed
     body the box lies at least ``margin`` away from the zero level and is never active.
-    Subclasses set ``self.lo, self.hi`` (the clip box), ``self.samples (k, 3)`` (the input points,
-    for :meth:`data_distance`) and either ``self.field`` (an MLSField in 3-D) or their own
-    ``_field(x, grad)``.
+    Subclasses set ``self.lo, self.hi`` (the clip box), ``self.samples (k, 3)`` (the input
+    points, for :meth:`data_distance`), ``self.epsilon`` and either ``self.field`` (an MLSField
+    in 3-D) or their own ``_field(x, grad)``.
     """
 
     type = "data"
@@ -84,6 +84,7 @@ class DataNode(Primitive):
     lo: FloatArray
     hi: FloatArray
     samples: FloatArray
+    epsilon: float
 
     def _field(self, x: FloatArray, grad: bool):
         """``u (n,)`` and, when ``grad``, ``g (n, 3)`` (else None) of the reconstructed field."""

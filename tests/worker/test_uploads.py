@@ -50,12 +50,17 @@ def job_of(upload_id):
     }
 
 
-def test_a_job_meshes_its_tenants_upload(queue, settings, redis_client, tmp_path):
-    upload_id = "up_" + "a1" * 12
+def run_upload_job(queue, settings, redis_client, tmp_path, tenant, tag):
+    """acme uploads a ball; ``tenant`` submits a job reading it; the task runs it here."""
+    upload_id = "up_" + tag * 12
     store_upload(settings, redis_client, "acme", upload_id, stl_bytes(tmp_path))
-    rec, _ = queue.submit("acme", job_of(upload_id))
+    rec, _ = queue.submit(tenant, job_of(upload_id))
     out = tasks.run_job(rec.id, redis=redis_client)
-    rec = queue.records.get(rec.id)
+    return out, queue.records.get(rec.id)
+
+
+def test_a_job_meshes_its_tenants_upload(queue, settings, redis_client, tmp_path):
+    out, rec = run_upload_job(queue, settings, redis_client, tmp_path, "acme", "a1")
     assert out["state"] == "succeeded", rec.error
     report_key = rec.artifact("report.json")["key"]
     report = json.loads(DirectoryStore(settings.results_dir).local_path(report_key).read_bytes())
@@ -64,11 +69,7 @@ def test_a_job_meshes_its_tenants_upload(queue, settings, redis_client, tmp_path
 
 
 def test_another_tenants_upload_is_not_found(queue, settings, redis_client, tmp_path):
-    upload_id = "up_" + "b2" * 12
-    store_upload(settings, redis_client, "acme", upload_id, stl_bytes(tmp_path))
-    rec, _ = queue.submit("globex", job_of(upload_id))
-    out = tasks.run_job(rec.id, redis=redis_client)
-    rec = queue.records.get(rec.id)
+    out, rec = run_upload_job(queue, settings, redis_client, tmp_path, "globex", "b2")
     assert out["state"] == "failed"
     assert rec.error["code"] == "invalid_spec"
     assert rec.error["errors"][0]["path"] == "domain.upload"
