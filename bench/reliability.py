@@ -34,7 +34,6 @@ import sys
 import tempfile
 import time
 import traceback
-import uuid
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -218,23 +217,9 @@ class Env:
         self.url = url
 
     def settings(self, name: str, **changes):
-        from worker.settings import Settings
+        from tests.conftest import ci_settings
 
-        tag = uuid.uuid4().hex[:10]
-        base = dict(
-            redis_url=self.url,
-            data_dir=self.tmp / name / "data",
-            queue=f"q-{tag}",
-            key_prefix=f"t-{tag}",
-            progress_interval_s=0.2,
-            monitoring_interval_s=2,
-            heartbeat_grace_s=5,
-            reaper_interval_s=1.0,
-            cancel_grace_s=3.0,
-            worker_ttl_s=20,
-            retries=2,
-        )
-        return Settings(**{**base, **changes})
+        return ci_settings(self.url, self.tmp / name / "data", **changes)
 
     def close(self) -> None:
         if self.server is not None:

@@ -72,14 +72,14 @@ def redis_client(redis_url):
     client.close()
 
 
-@pytest.fixture
-def settings(redis_url, tmp_path: Path):
+def ci_settings(redis_url: str, data_dir: Path, **changes):
+    """Settings with a fresh key prefix and queue and RELIABILITY.md's CI-profile timings."""
     from worker.settings import Settings
 
     tag = uuid.uuid4().hex[:10]
-    return Settings(
+    base = dict(
         redis_url=redis_url,
-        data_dir=tmp_path / "data",
+        data_dir=data_dir,
         queue=f"q-{tag}",
         key_prefix=f"t-{tag}",
         progress_interval_s=0.2,
@@ -89,8 +89,13 @@ def settings(redis_url, tmp_path: Path):
         cancel_grace_s=3.0,
         worker_ttl_s=20,
         retries=2,
-        memory_limit_mb=4096,
     )
+    return Settings(**{**base, **changes})
+
+
+@pytest.fixture
+def settings(redis_url, tmp_path: Path):
+    return ci_settings(redis_url, tmp_path / "data", memory_limit_mb=4096)
 
 
 @pytest.fixture
