@@ -10,6 +10,9 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from meshing._typing import FloatArray, IntArray
+from meshing.kernels import face_neighbors, sub_neighbors
+from meshing.kernels import signed_volumes6 as _signed_volumes6
+from meshing.kernels import unique_edges as _unique_edges
 
 # For a det > 0 tet (p0, p1, p2, p3) the face opposite local vertex f, ordered so that
 # (b - a) x (c - a) points OUT of the tet (ALGORITHM.md section 3, F_vf).
@@ -27,6 +30,13 @@ def signed_volumes6(points: FloatArray, tets: IntArray) -> FloatArray:
     tets : (m, 4) int
     returns : (m,) float, ``det[p1 - p0, p2 - p0, p3 - p0]``
     """
+    return _signed_volumes6(
+        np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tets, dtype=np.int64)
+    )
+
+
+def _signed_volumes6_numpy(points: FloatArray, tets: IntArray) -> FloatArray:
+    """:func:`signed_volumes6` in numpy (the reference of the numba kernel)."""
     p0 = points[tets[:, 0]]
     a = points[tets[:, 1]] - p0
     b = points[tets[:, 2]] - p0
@@ -34,12 +44,15 @@ def signed_volumes6(points: FloatArray, tets: IntArray) -> FloatArray:
     return np.einsum("ij,ij->i", a, np.cross(b, c))
 
 
-def delaunay(points: FloatArray, min_volume: float = 0.0) -> IntArray:
+def delaunay(points: FloatArray, min_volume: float = 0.0, neighbors: bool = False):
     """Delaunay tetrahedra of ``points``, positively oriented, degenerate ones dropped.
 
     points : (n, 3) float
     min_volume : tets with ``|6 V| <= min_volume`` are dropped (pass e.g. ``1e-12 * h**3``)
-    returns : (m, 4) int64 with ``signed_volumes6 > min_volume``
+    neighbors : also return the face adjacency (Qhull's, free)
+    returns : (m, 4) int64 with ``signed_volumes6 > min_volume``; with ``neighbors``, also
+              (m, 4) int64, the tet across the face opposite local vertex f (-1: none, or a
+              dropped degenerate tet)
     """
     tri = Delaunay(points, qhull_options="Qbb Qc Qz Q12")
     tets = np.ascontiguousarray(tri.simplices, dtype=np.int64)
@@ -47,20 +60,20 @@ def delaunay(points: FloatArray, min_volume: float = 0.0) -> IntArray:
     neg = vol6 < 0
     tets[neg] = tets[neg][:, [1, 0, 2, 3]]
     keep = np.abs(vol6) > min_volume
-    return tets[keep]
+    if not neighbors:
+        return tets[keep]
+    nbr = np.ascontiguousarray(tri.neighbors, dtype=np.int64)
+    nbr[neg] = nbr[neg][:, [1, 0, 2, 3]]
+    return tets[keep], sub_neighbors(nbr, keep)
 
 
 def unique_edges(tets: IntArray, n_points: int) -> tuple[IntArray, IntArray]:
     """Unique edges of ``tets`` and, for every tet edge, its index in that list.
 
-    returns : edges (e, 2) int64 with ``edges[:, 0] < edges[:, 1]``;
+    returns : edges (e, 2) int64 with ``edges[:, 0] < edges[:, 1]``, in lexicographic order;
               inverse (m, 6) int64 into ``edges`` following EDGE_TABLE
     """
-    e = np.sort(tets[:, EDGE_TABLE].reshape(-1, 2), axis=1)
-    key = e[:, 0] * n_points + e[:, 1]
-    ukey, inv = np.unique(key, return_inverse=True)
-    edges = np.stack([ukey // n_points, ukey % n_points], axis=1)
-    return edges, inv.reshape(-1, 6)
+    return _unique_edges(np.ascontiguousarray(tets, dtype=np.int64), int(n_points))
 
 
 def face_keys(tets: IntArray, n_points: int) -> IntArray:
@@ -78,9 +91,15 @@ def boundary_face_mask(tets: IntArray, n_points: int) -> IntArray:
 
     returns : (m, 4) bool, face f opposite local vertex f
     """
-    keys = face_keys(tets, n_points).ravel()
-    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    return (counts[inv] == 1).reshape(-1, 4)
+    return tet_neighbors(tets) < 0
+
+
+def tet_neighbors(tets: IntArray) -> IntArray:
+    """Face adjacency of any tets (without Qhull): the tet across each face, -1 if none.
+
+    returns : (m, 4) int64, face f opposite local vertex f
+    """
+    return face_neighbors(np.ascontiguousarray(tets, dtype=np.int64))
 
 
 def oriented_boundary_faces(tets: IntArray, isb: IntArray) -> tuple[IntArray, IntArray]:

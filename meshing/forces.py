@@ -1,6 +1,8 @@
 """The forces of the self-organization (ALGORITHM.md section 3; paper, formulas (1)-(3)).
 
-Every kernel returns a per-vertex force ``(n, 3) float`` accumulated with ``np.bincount``.
+Every kernel returns a per-vertex force ``(n, 3) float``. F_e, F_ee and F_vf run as numba
+loops (:mod:`meshing.kernels`) that sum in the order of the numpy reference kept here
+(``_*_numpy``: per-element arrays scattered with ``np.bincount``), so both give the same bits.
 The repulsive struts F_e, the edge-edge force F_ee and the vertex-face force F_vf conserve
 momentum (their sum over all vertices is zero); the sharpening force F_b pulls boundary
 vertices onto the tangent planes of their boundary faces, which makes sharp edges and conical
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from meshing import kernels
 from meshing._typing import FloatArray, IntArray
 from meshing.delaunay import FACE_TABLE, OPPOSITE_EDGE_PAIRS
 
@@ -39,7 +42,7 @@ def scatter(n: int, idx: IntArray, values: FloatArray) -> FloatArray:
     return out
 
 
-def edge_force(points: FloatArray, edges: IntArray, rest: FloatArray) -> FloatArray:
+def _edge_force_numpy(points: FloatArray, edges: IntArray, rest: FloatArray) -> FloatArray:
     """Repulsive struts F_e (1): ``dhat (L0 - L)_+`` on i, the opposite on j.
 
     edges : (e, 2) int
@@ -53,7 +56,7 @@ def edge_force(points: FloatArray, edges: IntArray, rest: FloatArray) -> FloatAr
     return scatter(n, edges[:, 0], fd) - scatter(n, edges[:, 1], fd)
 
 
-def edge_edge_force(points: FloatArray, tets: IntArray, rest: FloatArray) -> FloatArray:
+def _edge_edge_force_numpy(points: FloatArray, tets: IntArray, rest: FloatArray) -> FloatArray:
     """Edge-edge repulsion F_ee between the three pairs of opposite edges of every tet.
 
     The force acts along the common perpendicular ``n_e`` of the two edge lines, only when
@@ -101,7 +104,7 @@ def edge_edge_force(points: FloatArray, tets: IntArray, rest: FloatArray) -> Flo
     return scatter(n, np.concatenate(idx_all), np.concatenate(val_all))
 
 
-def vertex_face_force(points: FloatArray, tets: IntArray, rest: FloatArray) -> FloatArray:
+def _vertex_face_force_numpy(points: FloatArray, tets: IntArray, rest: FloatArray) -> FloatArray:
     """Vertex-face repulsion F_vf for the four (face, opposite vertex) pairs of every tet.
 
     Magnitude ``(L0 - |q|)_+ sin^2(alpha)`` with ``q`` from the face centroid to the vertex and
@@ -134,6 +137,49 @@ def vertex_face_force(points: FloatArray, tets: IntArray, rest: FloatArray) -> F
         idx_all += [tets[:, v], tets[:, fa], tets[:, fb], tets[:, fc]]
         val_all += [fv, -fv / 3.0, -fv / 3.0, -fv / 3.0]
     return scatter(n, np.concatenate(idx_all), np.concatenate(val_all))
+
+
+def edge_force(points: FloatArray, edges: IntArray, rest: FloatArray) -> FloatArray:
+    """Repulsive struts F_e (1): ``dhat (L0 - L)_+`` on i, the opposite on j.
+
+    edges : (e, 2) int
+    rest : (e,) float, the rest length ``L0 = M f(midpoint)``
+    """
+    return kernels.edge_force_sum(_f64(points), _i64(edges), _f64(rest))
+
+
+def edge_edge_force(points: FloatArray, tets: IntArray, rest: FloatArray) -> FloatArray:
+    """Edge-edge repulsion F_ee between the three pairs of opposite edges of every tet.
+
+    The force acts along the common perpendicular ``n_e`` of the two edge lines, only when
+    both of its feet lie on the segments (D9), with the bounded magnitude ``(L0 - |n_e|)_+``
+    distributed to the end points by the foot parameters, so momentum is conserved.
+
+    tets : (m, 4) int
+    rest : (m,) float, ``M f(c)`` at the tet centroid (the rest distance is rest / sqrt 2)
+    """
+    return kernels.edge_edge_force_sum(_f64(points), _i64(tets), _f64(rest), EDGE_EDGE_REST)
+
+
+def vertex_face_force(points: FloatArray, tets: IntArray, rest: FloatArray) -> FloatArray:
+    """Vertex-face repulsion F_vf for the four (face, opposite vertex) pairs of every tet.
+
+    Magnitude ``(L0 - |q|)_+ sin^2(alpha)`` with ``q`` from the face centroid to the vertex and
+    alpha its angle to the face normal; ``+m n_in`` on the vertex, ``-m n_in / 3`` on each face
+    vertex. The normal comes from the (positive) tet orientation, not from the sign of
+    ``n.q`` (flat tets).
+
+    rest : (m,) float, ``M f(c)`` (the rest height is sqrt(2/3) rest)
+    """
+    return kernels.vertex_face_force_sum(_f64(points), _i64(tets), _f64(rest), VERTEX_FACE_REST)
+
+
+def _i64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def sharpening_force(points: FloatArray, faces: IntArray, centroid_grad: FloatArray) -> FloatArray:

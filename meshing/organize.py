@@ -19,13 +19,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from meshing import kernels
 from meshing._typing import FloatArray, IntArray
 from meshing.delaunay import (
-    FACE_TABLE,
     boundary_face_mask,
     delaunay,
     oriented_boundary_faces,
     signed_volumes6,
+    tet_neighbors,
     unique_edges,
 )
 from meshing.errors import MeshingError
@@ -41,7 +42,7 @@ from meshing.forces import (
     vertex_face_force,
 )
 from meshing.implicit.project import project
-from meshing.sculpt import SculptStats, dihedral_extremes, sculpt
+from meshing.sculpt import SculptStats, dihedral_extremes, sculpt, sculpt_adjacency
 
 log = logging.getLogger(__name__)
 
@@ -178,18 +179,34 @@ def initial_points(f, sizing, lo, hi, params: OrganizeParams, rng) -> FloatArray
     return np.concatenate(chunks)
 
 
-def _solid_euler(tets: IntArray, n: int) -> int:
-    """V - E + F - T over the entities of the kept tets."""
+def _solid_euler(
+    tets: IntArray, n: int, edges: IntArray | None = None, neighbors: IntArray | None = None
+) -> int:
+    """V - E + F - T over the entities of the kept tets.
+
+    edges, neighbors : ``unique_edges(tets, n)[0]`` and the face adjacency, when at hand
+    """
     if len(tets) == 0:
         return 0
-    nv = len(np.unique(tets))
-    ne = len(unique_edges(tets, n)[0])
-    f = np.sort(tets[:, FACE_TABLE].reshape(-1, 3), axis=1)
-    nf = len(np.unique((f[:, 0] * n + f[:, 1]) * n + f[:, 2]))
+    nv = int(np.count_nonzero(np.bincount(tets.ravel(), minlength=n)))
+    ne = len(unique_edges(tets, n)[0] if edges is None else edges)
+    if neighbors is None:
+        neighbors = tet_neighbors(tets)
+    # a boundary face belongs to one tet, every other face to two
+    n_bnd = int(np.count_nonzero(neighbors < 0))
+    nf = n_bnd + (4 * len(tets) - n_bnd) // 2
     return int(nv - ne + nf - len(tets))
 
 
 def _radius_edge(points: FloatArray, tets: IntArray) -> FloatArray:
+    """Circumradius over shortest edge of every tet (numba; :func:`_radius_edge_numpy` is the
+    reference)."""
+    return kernels.radius_edge(
+        np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tets, dtype=np.int64)
+    )
+
+
+def _radius_edge_numpy(points: FloatArray, tets: IntArray) -> FloatArray:
     """Circumradius over shortest edge of every tet."""
     p = points[tets]
     a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
@@ -277,10 +294,10 @@ def organize(
             need = moved.max() > params.ttol or (signed_volumes6(P, T) <= 0.0).any()
         if need:
             t0 = time.perf_counter()
-            T_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3)
+            T_all, N_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3, neighbors=True)
             timings["delaunay"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats)
+            T, T_nbr = sculpt_adjacency(P, T_all, f, size, eps_hat, uv, gv, sv, sstats, N_all)
             timings["sculpt"] += time.perf_counter() - t0
             P_tri = P.copy()
             n_tri += 1
@@ -290,12 +307,13 @@ def organize(
                     f"mesh size h = {sizing.h_min:g}",
                     code="domain_too_thin",
                 )
-            isb = boundary_face_mask(T, len(P))
-            faces, _ = oriented_boundary_faces(T, isb)
+            faces, _ = oriented_boundary_faces(T, T_nbr < 0)
             edges, _ = unique_edges(T, len(P))
             if check_now:
                 t0 = time.perf_counter()
-                crit = _criteria(k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target)
+                crit = _criteria(
+                    k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target, edges, T_nbr
+                )
                 criteria.append(crit)
                 min_dih = crit.min_dihedral
                 timings["criteria"] += time.perf_counter() - t0
@@ -365,8 +383,7 @@ def organize(
         bidx = np.flatnonzero(bmask)
         if len(bidx):
             ev = f.eval_active(P[bidx], params.kink_band * params.f_scale * sizing.h_min)
-        c = P[T].mean(axis=1)
-        rest_c = size(c)
+        rest_c = size(kernels.tet_centroids(P, T))
         rest_e = size(0.5 * (P[edges[:, 0]] + P[edges[:, 1]]))
         F_rep = (
             W_E * edge_force(P, edges, rest_e)
@@ -656,10 +673,15 @@ def _refinement_points(
     return x[taken], snap_idx, snap_x
 
 
-def _criteria(k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target) -> Criteria:
-    """Evaluate the termination criteria (a)-(d) of ALGORITHM.md section 6."""
+def _criteria(
+    k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target, edges=None, neighbors=None
+) -> Criteria:
+    """Evaluate the termination criteria (a)-(d) of ALGORITHM.md section 6.
+
+    edges, neighbors : the unique edges and the face adjacency of T, when at hand
+    """
     n = len(P)
-    chi = _solid_euler(T, n)
+    chi = _solid_euler(T, n, edges, neighbors)
     bverts = np.unique(faces)
     gn = np.sqrt(np.einsum("ij,ij->i", gv, gv))
     prox_fail = int((np.abs(uv[bverts]) > eps_hat * sv[bverts] * gn[bverts]).sum())

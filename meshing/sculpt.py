@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from meshing import kernels
 from meshing._typing import FloatArray, IntArray
-from meshing.delaunay import EDGE_TABLE, FACE_TABLE, face_keys
+from meshing.delaunay import FACE_TABLE, oriented_boundary_faces, tet_neighbors
 
 BRIDGE_SAMPLES = np.array([0.25, 0.5, 0.75])
 """Samples on the segment from a face vertex to the incentre (the incentre itself, t = 1,
@@ -56,16 +57,17 @@ def dihedral_extremes(points: FloatArray, tets: IntArray) -> tuple[FloatArray, F
 
     returns : min (m,), max (m,)
     """
-    p = points[tets]  # (m, 4, 3)
-    normals = np.empty((len(tets), 4, 3))
-    for f in range(4):
-        a, b, c = (p[:, k] for k in FACE_TABLE[f])
-        normals[:, f] = np.cross(b - a, c - a)
-    norms = np.sqrt(np.einsum("mfi,mfi->mf", normals, normals))
-    unit = normals / np.maximum(norms, 1e-300)[..., None]
-    cosang = np.einsum("mpi,mpi->mp", unit[:, FACE_PAIRS[:, 0]], unit[:, FACE_PAIRS[:, 1]])
+    cosang = kernels.dihedral_cosines(_f64(points), _i64(tets))
     dihedral = 180.0 - np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
     return dihedral.min(axis=1), dihedral.max(axis=1)
+
+
+def _i64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def _norm(v: FloatArray) -> FloatArray:
@@ -96,28 +98,32 @@ def face_vertex_marks(points: FloatArray, faces: IntArray, value: Callable) -> I
     return (u_seg > 0.0).any(axis=2) | (u_inc > 0.0)[:, None]
 
 
-def bridge_flags(points: FloatArray, tets: IntArray, value: Callable) -> IntArray:
+def bridge_flags(
+    points: FloatArray, tets: IntArray, value: Callable, neighbors: IntArray | None = None
+) -> IntArray:
     """Rule II (D12) for each tet: is it a bridge?
 
     Each face shared by two tets is sampled once. The tet is a bridge when one of its vertices
     has 3 marks (one per face it lies on) or at least two vertices have 2 or more.
 
     value : callable (j, 3) -> (j,), u
+    neighbors : (m, 4) int, the face adjacency of ``tets`` (computed when not given)
     returns : (m,) bool
     """
     m = len(tets)
     if m == 0:
         return np.zeros(0, dtype=bool)
-    n = int(tets.max()) + 1
+    if neighbors is None:
+        neighbors = tet_neighbors(tets)
+    ids, first = kernels.face_ids(_i64(neighbors))
     tri = np.sort(tets[:, FACE_TABLE], axis=2).reshape(-1, 3)  # (4m, 3) sorted triples
-    key = (tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2]
-    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
-    marks = face_vertex_marks(points, tri[first], value)[inv].reshape(m, 4, 3)
+    # u is evaluated point by point, so the order of the distinct faces does not matter
+    marks = face_vertex_marks(points, tri[first], value)[ids.ravel()].reshape(m, 4, 3)
     count = np.zeros((m, 4), dtype=np.int64)
     for f in range(4):
         # the tet's local vertices of face f, and where each sits in the sorted triple
         glob = tets[:, FACE_TABLE[f]]  # (m, 3)
-        srt = np.sort(glob, axis=1)
+        srt = tri.reshape(m, 4, 3)[:, f]
         for j in range(3):
             pos = (srt == glob[:, j : j + 1]).argmax(axis=1)
             count[:, FACE_TABLE[f, j]] += marks[np.arange(m), f, pos]
@@ -128,11 +134,15 @@ def enters_tet(points: FloatArray, tets: IntArray, direction: FloatArray) -> Int
     """Whether the ray from each vertex along ``direction`` of that vertex enters the tet.
 
     Solves ``[a - p, b - p, c - p] lam = d`` over the other three vertices by Cramer's rule
-    and tests ``lam >= 0``.
+    and tests ``lam >= 0`` (numba; :func:`_enters_tet_numpy` is the reference).
 
     direction : (n, 3) float, per vertex (the outward unit normal ghat)
     returns : (m, 4) bool
     """
+    return kernels.enters_tet(_f64(points), _i64(tets), _f64(direction))
+
+
+def _enters_tet_numpy(points: FloatArray, tets: IntArray, direction: FloatArray) -> IntArray:
     p = points[tets]
     out = np.empty((len(tets), 4), dtype=bool)
     for v in range(4):
@@ -159,6 +169,7 @@ def sculpt(
     gv: FloatArray,
     sv: FloatArray,
     stats: SculptStats | None = None,
+    neighbors: IntArray | None = None,
 ) -> IntArray:
     """Apply rules I-V and return the kept tets.
 
@@ -168,28 +179,48 @@ def sculpt(
     size : callable, the local target ``M f(x)``
     eps_hat : relative geometric tolerance, eps_b = eps_hat M f
     uv, gv, sv : (n,), (n, 3), (n,) u, grad u and M f at the vertices
+    neighbors : (m, 4) int, the face adjacency of ``tets`` (``delaunay(..., neighbors=True)``;
+                computed when not given)
     returns : (k, 4) int, the kept tets
     """
+    return sculpt_adjacency(points, tets, f, size, eps_hat, uv, gv, sv, stats, neighbors)[0]
+
+
+def sculpt_adjacency(
+    points: FloatArray,
+    tets: IntArray,
+    f,
+    size: Callable[[FloatArray], FloatArray],
+    eps_hat: float,
+    uv: FloatArray,
+    gv: FloatArray,
+    sv: FloatArray,
+    stats: SculptStats | None = None,
+    neighbors: IntArray | None = None,
+) -> tuple[IntArray, IntArray]:
+    """:func:`sculpt`, returning the kept tets and their face adjacency ``(k, 4)`` (-1 on the
+    boundary: ``neighbors < 0`` is the boundary face mask)."""
     stats = stats if stats is not None else SculptStats()
     n = len(points)
-    c = points[tets].mean(axis=1)
+    if neighbors is None:
+        neighbors = tet_neighbors(tets)
+    points = _f64(points)
+    c = kernels.tet_centroids(points, _i64(tets))
     uc, gc = f.eval(c)
     inside = uc <= 0.0
     stats.outside = int((~inside).sum())
     T = tets[inside]
+    nbr = kernels.sub_neighbors(_i64(neighbors), inside)
     c, uc, gc = c[inside], uc[inside], gc[inside]
     m = len(T)
     if m == 0:
-        return T
+        return T, nbr
     sc = size(c)
     gcn = _norm(gc)
     dist_c = uc / np.maximum(gcn, 1e-300)
 
-    p = points[T]
-    e = p[:, EDGE_TABLE[:, 1]] - p[:, EDGE_TABLE[:, 0]]
-    elen = _norm(e)
-    mids = 0.5 * (p[:, EDGE_TABLE[:, 1]] + p[:, EDGE_TABLE[:, 0]])
-    rho = (elen / size(mids.reshape(-1, 3)).reshape(m, 6)).max(axis=1)
+    elen, mids = kernels.tet_edges(points, T)  # (m, 6), (6 m, 3)
+    rho = (elen / size(mids).reshape(m, 6)).max(axis=1)
 
     gvn = np.maximum(_norm(gv), 1e-300)
     dv = uv / gvn  # signed distance estimate at the vertices
@@ -220,35 +251,27 @@ def sculpt(
     dmin[idx], dmax[idx] = dihedral_extremes(points, T[idx])
     flat = (dmin < FLAT_MIN_DIHEDRAL) | (dmax > FLAT_MAX_DIHEDRAL)
 
-    keys = face_keys(T, n)
-    _, fid = np.unique(keys.ravel(), return_inverse=True)
-    fid = fid.reshape(m, 4)
-    nf = int(fid.max()) + 1
     alive = np.ones(m, dtype=bool)
 
-    def external() -> IntArray:
-        counts = np.bincount(fid[alive].ravel(), minlength=nf)
-        isb = (counts[fid] == 1) & alive[:, None]
-        return isb
+    def external() -> tuple[IntArray, IntArray]:
+        return kernels.boundary_flags(nbr, alive)
 
     def pocket_free(isb: IntArray) -> IntArray:
-        bvert = np.zeros(n, dtype=bool)
-        owner, local = np.nonzero(isb)
-        bvert[T[owner[:, None], FACE_TABLE[local]].ravel()] = True
-        return ~(guarded & ~bvert[T]).any(axis=1)
+        return kernels.pocket_free(T, isb, guarded, n)
 
     while True:
         stats.passes += 1
-        ext = external().any(axis=1)
+        _, ext = external()
         todo = np.flatnonzero(ext & ~bridge_known)
         if len(todo):
-            bridge[todo] = bridge_flags(points, T[todo], f)
+            sub = np.zeros(m, dtype=bool)
+            sub[todo] = True
+            bridge[todo] = bridge_flags(points, T[todo], f, kernels.sub_neighbors(nbr, sub))
             bridge_known[todo] = True
         rm = ext & bridge
         n_bridge = int(rm.sum())
         alive[rm] = False
-        isb = external()
-        ext = isb.any(axis=1)
+        isb, ext = external()
         rm = ext & shallow & pocket_free(isb)
         n_shallow = int(rm.sum())
         alive[rm] = False
@@ -257,14 +280,15 @@ def sculpt(
         if n_bridge == 0 and n_shallow == 0:
             break
 
-    isb = external()
-    ext = isb.any(axis=1)
+    isb, ext = external()
     rm = ext & flat & near & pocket_free(isb)
     stats.flat = int(rm.sum())
     alive[rm] = False
-    kept = repair_manifold(points, T[alive])
+    kept, kept_nbr = repair_manifold(
+        points, T[alive], neighbors=kernels.sub_neighbors(nbr, alive), return_neighbors=True
+    )
     stats.manifold_repair += int(alive.sum()) - len(kept)
-    return kept
+    return kept, kept_nbr
 
 
 def _tet_volumes(points: FloatArray, tets: IntArray) -> FloatArray:
@@ -345,9 +369,18 @@ def nonmanifold_edge_fans(
     e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     key, counts = np.unique(e[:, 0] * n_points + e[:, 1], return_counts=True)
     out = []
-    for k in key[counts > 2]:
+    bad = key[counts > 2]
+    if len(bad) == 0:
+        return out
+    # the tets of each vertex, in increasing order
+    order = np.argsort(tets.ravel(), kind="stable")
+    start = np.concatenate([[0], np.cumsum(np.bincount(tets.ravel(), minlength=n_points))])
+    tet_of = order // 4
+    for k in bad:
         a, b = divmod(int(k), n_points)
-        ts = np.flatnonzero((tets == a).any(axis=1) & (tets == b).any(axis=1))
+        ts = np.intersect1d(
+            tet_of[start[a] : start[a + 1]], tet_of[start[b] : start[b + 1]], assume_unique=True
+        )
         others = np.sort(tets[ts][(tets[ts] != a) & (tets[ts] != b)].reshape(-1, 2), axis=1)
         # tets sharing a third vertex share a face through the edge: one fan
         ids, inv = np.unique(others.ravel(), return_inverse=True)
@@ -357,7 +390,13 @@ def nonmanifold_edge_fans(
     return out
 
 
-def repair_manifold(points: FloatArray, tets: IntArray, max_rounds: int = 8) -> IntArray:
+def repair_manifold(
+    points: FloatArray,
+    tets: IntArray,
+    max_rounds: int = 8,
+    neighbors: IntArray | None = None,
+    return_neighbors: bool = False,
+):
     """Make the boundary of the kept tets a 2-manifold.
 
     Where pieces of the solid touch along an edge only (thin wedges of the outside between
@@ -365,15 +404,20 @@ def repair_manifold(points: FloatArray, tets: IntArray, max_rounds: int = 8) -> 
     pinched at a vertex, the tets under its boundary fan of smallest volume are removed.
     Repeats until no such contact is left (at most ``max_rounds`` rounds).
 
-    returns : (k, 4) int, the kept tets
+    neighbors : (m, 4) int, the face adjacency of ``tets`` (computed when not given)
+    returns : (k, 4) int, the kept tets; with ``return_neighbors`` also their adjacency
     """
+    n = len(points)
+    nbr = tet_neighbors(tets) if neighbors is None else _i64(neighbors)
     for _ in range(max_rounds):
-        n = len(points)
-        bnd = _boundary(tets, n)
-        groups = nonmanifold_edge_fans(tets, n, bnd)
-        if not groups:
+        bnd = oriented_boundary_faces(tets, nbr < 0)
+        # the fast test first: most rounds find a manifold boundary and stop here
+        bad_edge, bad_vertex = kernels.manifold_defects(_i64(bnd[0]), n)
+        if bad_edge:
+            groups = nonmanifold_edge_fans(tets, n, bnd)
+        elif bad_vertex:
             groups = nonmanifold_vertex_fans(tets, n, bnd)
-        if not groups:
+        else:
             break
         vol = _tet_volumes(points, tets)
         drop = np.zeros(len(tets), dtype=bool)
@@ -381,4 +425,5 @@ def repair_manifold(points: FloatArray, tets: IntArray, max_rounds: int = 8) -> 
             smallest = min(pieces, key=lambda t: vol[t].sum())
             drop[smallest] = True
         tets = tets[~drop]
-    return tets
+        nbr = kernels.sub_neighbors(nbr, ~drop)
+    return (tets, nbr) if return_neighbors else tets

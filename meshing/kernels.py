@@ -1,0 +1,707 @@
+"""Numba kernels of the self-organization: tet adjacency, force sums and per-tet geometry.
+
+Each kernel reproduces the numpy expression it replaces operation for operation (same
+products, same order of additions, accumulators starting at 0.0 as ``np.bincount`` and
+``np.einsum`` do), so the meshes are the same bit for bit; ``tests/meshing/test_kernels.py``
+holds every kernel to its numpy reference.
+
+- adjacency: :func:`face_neighbors` (hash of the sorted face triples, for tets that do not
+  come from Qhull), :func:`sub_neighbors` (the neighbours of a subset of tets),
+  :func:`boundary_flags` (a face is on the boundary of the alive tets iff its neighbour is
+  missing or dead), :func:`face_ids` (one id per distinct face), :func:`unique_edges`
+  (sorted unique edges and each tet edge's index, without sorting all ``6 m`` keys),
+  :func:`manifold_defects` (does the boundary have an edge of more than two faces, or a
+  vertex whose faces form more than one fan);
+- forces: the repulsive sums F_e, F_ee, F_vf, scattered in the order of the concatenated
+  numpy arrays they replace;
+- geometry: the six dihedral cosines of every tet, the ray test of sculpting rule D13 and the
+  radius-edge ratio.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True, fastmath=False)
+
+_FACE = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
+_EDGE = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
+_OPP = np.array([[0, 2, 1, 3], [0, 1, 2, 3], [0, 3, 1, 2]], dtype=np.int64)
+"""The opposite edge pairs ``(i1, i3), (i2, i4)`` of OPPOSITE_EDGE_PAIRS, flattened."""
+_PAIRS = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
+"""FACE_PAIRS of sculpt.dihedral_extremes."""
+
+
+# --------------------------------------------------------------------------- adjacency
+
+
+@nb.njit(**_JIT)
+def _sort3(a, b, c):
+    if a > b:
+        a, b = b, a
+    if b > c:
+        b, c = c, b
+    if a > b:
+        a, b = b, a
+    return a, b, c
+
+
+@nb.njit(**_JIT)
+def face_neighbors(tets: np.ndarray) -> np.ndarray:
+    """Face adjacency of ``tets``: the tet across face ``f`` (opposite local vertex f).
+
+    A face of one tet has neighbour -1. (A face shared by more than two tets, which no
+    triangulation has, gets one of the others.) Open addressing on the key of the sorted
+    triple, ``(a n + b) n + c`` (exact below 2 million vertices), Fibonacci-hashed.
+
+    tets : (m, 4) int64
+    returns : (m, 4) int64
+    """
+    m = tets.shape[0]
+    nbr = np.full((m, 4), -1, dtype=np.int64)
+    if m == 0:
+        return nbr
+    n = np.int64(tets.max()) + 1
+    bits = 1
+    while (1 << bits) < 8 * m:
+        bits += 1
+    size = 1 << bits
+    mask = size - 1
+    shift = np.uint64(64 - bits)
+    golden = np.uint64(0x9E3779B97F4A7C15)
+    slot_key = np.full(size, -1, dtype=np.int64)
+    slot_face = np.empty(size, dtype=np.int64)
+    for t in range(m):
+        for f in range(4):
+            a, b, c = _sort3(tets[t, _FACE[f, 0]], tets[t, _FACE[f, 1]], tets[t, _FACE[f, 2]])
+            key = (a * n + b) * n + c
+            s = np.int64((np.uint64(key) * golden) >> shift)
+            while True:
+                sk = slot_key[s]
+                if sk == -1:
+                    slot_key[s] = key
+                    slot_face[s] = 4 * t + f
+                    break
+                if sk == key:
+                    other = slot_face[s]
+                    ot = other // 4
+                    nbr[t, f] = ot
+                    if nbr[ot, other % 4] == -1:
+                        nbr[ot, other % 4] = t
+                    break
+                s = (s + 1) & mask
+    return nbr
+
+
+@nb.njit(**_JIT)
+def sub_neighbors(nbr: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The neighbours of the kept tets, renumbered; a dropped neighbour becomes -1.
+
+    nbr : (m, 4) int64; keep : (m,) bool
+    returns : (k, 4) int64 with k = keep.sum()
+    """
+    m = nbr.shape[0]
+    new = np.full(m, -1, dtype=np.int64)
+    k = 0
+    for t in range(m):
+        if keep[t]:
+            new[t] = k
+            k += 1
+    out = np.empty((k, 4), dtype=np.int64)
+    for t in range(m):
+        if keep[t]:
+            for f in range(4):
+                o = nbr[t, f]
+                out[new[t], f] = new[o] if o >= 0 else -1
+    return out
+
+
+@nb.njit(**_JIT)
+def boundary_flags(nbr: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Faces of the alive tets that no other alive tet shares, and the tets that have one.
+
+    nbr : (m, 4) int64; alive : (m,) bool
+    returns : (m, 4) bool; (m,) bool, its ``any(axis=1)``
+    """
+    m = nbr.shape[0]
+    out = np.zeros((m, 4), dtype=np.bool_)
+    ext = np.zeros(m, dtype=np.bool_)
+    for t in range(m):
+        if alive[t]:
+            for f in range(4):
+                o = nbr[t, f]
+                b = o < 0 or not alive[o]
+                out[t, f] = b
+                ext[t] |= b
+    return out, ext
+
+
+@nb.njit(**_JIT)
+def pocket_free(tets: np.ndarray, isb: np.ndarray, guarded: np.ndarray, n_points: int):
+    """Tets none of whose guarded vertices is off the flagged faces: removing them exposes
+    no guarded vertex (``~(guarded & ~bvert[tets]).any(axis=1)``).
+
+    tets : (m, 4) int64; isb, guarded : (m, 4) bool
+    returns : (m,) bool
+    """
+    bvert = face_vertex_mask(tets, isb, n_points)
+    m = tets.shape[0]
+    out = np.ones(m, dtype=np.bool_)
+    for t in range(m):
+        for k in range(4):
+            if guarded[t, k] and not bvert[tets[t, k]]:
+                out[t] = False
+                break
+    return out
+
+
+@nb.njit(**_JIT)
+def face_ids(nbr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One id per distinct face, numbered in the order of first appearance (tet, local face).
+
+    nbr : (m, 4) int64
+    returns : ids (m, 4) int64; first (nf,) int64, the first ``4 t + f`` of each face
+    """
+    m = nbr.shape[0]
+    ids = np.empty((m, 4), dtype=np.int64)
+    first = np.empty(4 * m, dtype=np.int64)
+    nf = 0
+    for t in range(m):
+        for f in range(4):
+            o = nbr[t, f]
+            if o < 0 or o > t:
+                ids[t, f] = nf
+                first[nf] = 4 * t + f
+                nf += 1
+            else:
+                g = 0
+                while g < 4 and nbr[o, g] != t:
+                    g += 1
+                if g == 4:  # not mutual (never for a triangulation): a face of its own
+                    ids[t, f] = nf
+                    first[nf] = 4 * t + f
+                    nf += 1
+                else:
+                    ids[t, f] = ids[o, g]
+    return ids, first[:nf]
+
+
+@nb.njit(**_JIT)
+def face_vertex_mask(tets: np.ndarray, isb: np.ndarray, n_points: int) -> np.ndarray:
+    """The vertices of the flagged faces.
+
+    tets : (m, 4) int64; isb : (m, 4) bool, face f opposite local vertex f
+    returns : (n_points,) bool
+    """
+    out = np.zeros(n_points, dtype=np.bool_)
+    for t in range(tets.shape[0]):
+        for f in range(4):
+            if isb[t, f]:
+                for j in range(3):
+                    out[tets[t, _FACE[f, j]]] = True
+    return out
+
+
+@nb.njit(**_JIT)
+def unique_edges(tets: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unique edges of ``tets`` in lexicographic order and each tet edge's index among them.
+
+    Same result as sorting the keys ``a n + b`` of all ``6 m`` edges: a counting sort by the
+    smaller end, then each vertex's (few) larger ends sorted.
+
+    returns : edges (e, 2) int64 with edges[:, 0] < edges[:, 1]; inverse (m, 6) int64
+    """
+    m = tets.shape[0]
+    count = np.zeros(n_points + 1, dtype=np.int64)
+    for t in range(m):
+        for j in range(6):
+            a = tets[t, _EDGE[j, 0]]
+            b = tets[t, _EDGE[j, 1]]
+            count[min(a, b) + 1] += 1
+    for v in range(n_points):
+        count[v + 1] += count[v]
+    fill = count[:-1].copy()
+    bucket_hi = np.empty(6 * m, dtype=np.int64)
+    bucket_at = np.empty(6 * m, dtype=np.int64)
+    for t in range(m):
+        for j in range(6):
+            a = tets[t, _EDGE[j, 0]]
+            b = tets[t, _EDGE[j, 1]]
+            if a > b:
+                a, b = b, a
+            s = fill[a]
+            bucket_hi[s] = b
+            bucket_at[s] = 6 * t + j
+            fill[a] = s + 1
+    inverse = np.empty(6 * m, dtype=np.int64)
+    edges = np.empty((6 * m, 2), dtype=np.int64)
+    pos = np.full(n_points, -1, dtype=np.int64)
+    ends = np.empty(64, dtype=np.int64)
+    ne = 0
+    for a in range(n_points):
+        s0 = count[a]
+        s1 = count[a + 1]
+        k = 0
+        for s in range(s0, s1):
+            b = bucket_hi[s]
+            if pos[b] < ne:  # not yet among this vertex's ends (earlier ids are < ne)
+                if k == ends.shape[0]:
+                    grown = np.empty(2 * k, dtype=np.int64)
+                    grown[:k] = ends
+                    ends = grown
+                # insertion into the sorted ends
+                i = k
+                while i > 0 and ends[i - 1] > b:
+                    ends[i] = ends[i - 1]
+                    i -= 1
+                ends[i] = b
+                k += 1
+                pos[b] = ne  # provisional: seen for this vertex
+        for j in range(k):
+            b = ends[j]
+            pos[b] = ne + j
+            edges[ne + j, 0] = a
+            edges[ne + j, 1] = b
+        for s in range(s0, s1):
+            inverse[bucket_at[s]] = pos[bucket_hi[s]]
+        ne += k
+    return edges[:ne].copy(), inverse.reshape(m, 6)
+
+
+@nb.njit(**_JIT)
+def manifold_defects(faces: np.ndarray, n_points: int) -> tuple[bool, bool]:
+    """Whether a boundary surface has an edge of more than two faces, and whether some vertex
+    has faces that form more than one fan (two faces of a vertex are in one fan when they
+    share an edge through it that exactly two faces share).
+
+    faces : (k, 3) int64
+    returns : (edge defect, vertex defect)
+    """
+    k = faces.shape[0]
+    start = np.zeros(n_points + 1, dtype=np.int64)
+    for i in range(k):
+        for j in range(3):
+            start[faces[i, j] + 1] += 1
+    for v in range(n_points):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    corner = np.empty(3 * k, dtype=np.int64)
+    for i in range(k):
+        for j in range(3):
+            v = faces[i, j]
+            corner[fill[v]] = 3 * i + j
+            fill[v] += 1
+    bad_vertex = False
+    parent = np.empty(3 * k, dtype=np.int64)
+    for v in range(n_points):
+        s0 = start[v]
+        d = start[v + 1] - s0
+        if d == 0:
+            continue
+        for p in range(d):
+            parent[p] = p
+        # the two other vertices of each corner's face: the ends of its edges through v
+        for p in range(d):
+            c = corner[s0 + p]
+            i = c // 3
+            j = c % 3
+            for w in (faces[i, (j + 1) % 3], faces[i, (j + 2) % 3]):
+                # corners of v whose face has the edge (v, w)
+                cnt = 0
+                other = -1
+                for q in range(d):
+                    cq = corner[s0 + q]
+                    iq = cq // 3
+                    if faces[iq, 0] == w or faces[iq, 1] == w or faces[iq, 2] == w:
+                        cnt += 1
+                        if q != p:
+                            other = q
+                if cnt > 2:
+                    return True, bad_vertex
+                if cnt == 2:
+                    ra = p
+                    while parent[ra] != ra:
+                        ra = parent[ra]
+                    rb = other
+                    while parent[rb] != rb:
+                        rb = parent[rb]
+                    if ra != rb:
+                        parent[max(ra, rb)] = min(ra, rb)
+        roots = 0
+        for p in range(d):
+            if parent[p] == p:
+                roots += 1
+        if roots > 1:
+            bad_vertex = True
+    return False, bad_vertex
+
+
+# --------------------------------------------------------------------------- forces
+
+
+@nb.njit(**_JIT)
+def _dot(x0, x1, x2, y0, y1, y2):
+    # np.einsum("ij,ij->i") over 3 components: SIMD lanes (x0 y0, x1 y1, x2 y2, 0, ...)
+    # summed as a tree, (x0 y0 + x2 y2) + x1 y1, added to the zeroed output
+    return 0.0 + ((x0 * y0 + x2 * y2) + x1 * y1)
+
+
+@nb.njit(**_JIT)
+def edge_force_sum(points: np.ndarray, edges: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """forces.edge_force: ``scatter(e0, fd) - scatter(e1, fd)``."""
+    n = points.shape[0]
+    ne = edges.shape[0]
+    plus = np.zeros((n, 3))
+    minus = np.zeros((n, 3))
+    for k in range(ne):
+        i = edges[k, 0]
+        j = edges[k, 1]
+        d0 = points[i, 0] - points[j, 0]
+        d1 = points[i, 1] - points[j, 1]
+        d2 = points[i, 2] - points[j, 2]
+        length = math.sqrt(_dot(d0, d1, d2, d0, d1, d2))
+        if length > 0.0:
+            push = max(rest[k] - length, 0.0) / max(length, 1e-300)
+        else:
+            push = 0.0
+        plus[i, 0] += d0 * push
+        plus[i, 1] += d1 * push
+        plus[i, 2] += d2 * push
+        minus[j, 0] += d0 * push
+        minus[j, 1] += d1 * push
+        minus[j, 2] += d2 * push
+    return plus - minus
+
+
+@nb.njit(**_JIT)
+def edge_edge_force_sum(
+    points: np.ndarray, tets: np.ndarray, rest: np.ndarray, rest_scale: float
+) -> np.ndarray:
+    """forces.edge_edge_force, scattered pair by pair, end point by end point."""
+    n = points.shape[0]
+    m = tets.shape[0]
+    out = np.zeros((n, 3))
+    mu = np.empty(m)
+    nu = np.empty(m)
+    fe = np.empty((m, 3))
+    for pr in range(3):
+        i1 = _OPP[pr, 0]
+        i3 = _OPP[pr, 1]
+        i2 = _OPP[pr, 2]
+        i4 = _OPP[pr, 3]
+        for t in range(m):
+            p1 = points[tets[t, i1]]
+            p3 = points[tets[t, i3]]
+            p2 = points[tets[t, i2]]
+            p4 = points[tets[t, i4]]
+            d10 = p3[0] - p1[0]
+            d11 = p3[1] - p1[1]
+            d12 = p3[2] - p1[2]
+            d20 = p4[0] - p2[0]
+            d21 = p4[1] - p2[1]
+            d22 = p4[2] - p2[2]
+            r0 = p1[0] - p2[0]
+            r1 = p1[1] - p2[1]
+            r2 = p1[2] - p2[2]
+            a11 = _dot(d10, d11, d12, d10, d11, d12)
+            a12 = _dot(d10, d11, d12, d20, d21, d22)
+            a22 = _dot(d20, d21, d22, d20, d21, d22)
+            b1 = _dot(d10, d11, d12, r0, r1, r2)
+            b2 = _dot(d20, d21, d22, r0, r1, r2)
+            D = a11 * a22 - a12 * a12
+            ok = D > 1e-12 * a11 * a22
+            Ds = D if ok else 1.0
+            m_ = (a12 * b2 - a22 * b1) / Ds
+            n_ = (a11 * b2 - a12 * b1) / Ds
+            ok = ok and (m_ >= 0.0) and (m_ <= 1.0) and (n_ >= 0.0) and (n_ <= 1.0)
+            e0 = (p1[0] + m_ * d10) - (p2[0] + n_ * d20)
+            e1 = (p1[1] + m_ * d11) - (p2[1] + n_ * d21)
+            e2 = (p1[2] + m_ * d12) - (p2[2] + n_ * d22)
+            L = math.sqrt(_dot(e0, e1, e2, e0, e1, e2))
+            ok = ok and L > 1e-12 * rest[t]
+            s = max(rest[t] * rest_scale - L, 0.0) / L if ok else 0.0
+            mu[t] = m_
+            nu[t] = n_
+            fe[t, 0] = e0 * s
+            fe[t, 1] = e1 * s
+            fe[t, 2] = e2 * s
+        for t in range(m):
+            v = tets[t, i1]
+            w = 1.0 - mu[t]
+            for c in range(3):
+                out[v, c] += w * fe[t, c]
+        for t in range(m):
+            v = tets[t, i3]
+            w = mu[t]
+            for c in range(3):
+                out[v, c] += w * fe[t, c]
+        for t in range(m):
+            v = tets[t, i2]
+            w = -(1.0 - nu[t])
+            for c in range(3):
+                out[v, c] += w * fe[t, c]
+        for t in range(m):
+            v = tets[t, i4]
+            w = -nu[t]
+            for c in range(3):
+                out[v, c] += w * fe[t, c]
+    return out
+
+
+@nb.njit(**_JIT)
+def vertex_face_force_sum(
+    points: np.ndarray, tets: np.ndarray, rest: np.ndarray, rest_scale: float
+) -> np.ndarray:
+    """forces.vertex_face_force, scattered vertex by vertex (the vertex, then its face's)."""
+    n = points.shape[0]
+    m = tets.shape[0]
+    out = np.zeros((n, 3))
+    fv = np.empty((m, 3))
+    for v in range(4):
+        fa = _FACE[v, 0]
+        fb = _FACE[v, 1]
+        fc = _FACE[v, 2]
+        for t in range(m):
+            a = points[tets[t, fa]]
+            b = points[tets[t, fb]]
+            c = points[tets[t, fc]]
+            p = points[tets[t, v]]
+            x0 = b[0] - a[0]
+            x1 = b[1] - a[1]
+            x2 = b[2] - a[2]
+            y0 = c[0] - a[0]
+            y1 = c[1] - a[1]
+            y2 = c[2] - a[2]
+            o0 = x1 * y2 - x2 * y1
+            o1 = x2 * y0 - x0 * y2
+            o2 = x0 * y1 - x1 * y0
+            nn = math.sqrt(_dot(o0, o1, o2, o0, o1, o2))
+            den = max(nn, 1e-300)
+            n0 = -o0 / den
+            n1 = -o1 / den
+            n2 = -o2 / den
+            q0 = p[0] - (a[0] + b[0] + c[0]) / 3.0
+            q1 = p[1] - (a[1] + b[1] + c[1]) / 3.0
+            q2_ = p[2] - (a[2] + b[2] + c[2]) / 3.0
+            q2 = _dot(q0, q1, q2_, q0, q1, q2_)
+            qn = _dot(q0, q1, q2_, n0, n1, n2)
+            qlen = math.sqrt(q2)
+            ok = (qlen > 1e-12 * rest[t]) and (nn > 0.0)
+            if ok:
+                sin2 = 1.0 - qn * qn / q2
+                mag = max(rest[t] * rest_scale - qlen, 0.0) * min(max(sin2, 0.0), 1.0)
+            else:
+                mag = 0.0
+            fv[t, 0] = n0 * mag
+            fv[t, 1] = n1 * mag
+            fv[t, 2] = n2 * mag
+        for t in range(m):
+            w = tets[t, v]
+            for c in range(3):
+                out[w, c] += fv[t, c]
+        for corner in (fa, fb, fc):
+            for t in range(m):
+                w = tets[t, corner]
+                for c in range(3):
+                    out[w, c] += -fv[t, c] / 3.0
+    return out
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+@nb.njit(**_JIT)
+def dihedral_cosines(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Cosines of the angles between the outward unit normals of the six face pairs.
+
+    returns : (m, 6) float, in the order of sculpt.FACE_PAIRS
+    """
+    m = tets.shape[0]
+    out = np.empty((m, 6))
+    unit = np.empty((4, 3))
+    for t in range(m):
+        for f in range(4):
+            a = points[tets[t, _FACE[f, 0]]]
+            b = points[tets[t, _FACE[f, 1]]]
+            c = points[tets[t, _FACE[f, 2]]]
+            x0 = b[0] - a[0]
+            x1 = b[1] - a[1]
+            x2 = b[2] - a[2]
+            y0 = c[0] - a[0]
+            y1 = c[1] - a[1]
+            y2 = c[2] - a[2]
+            o0 = x1 * y2 - x2 * y1
+            o1 = x2 * y0 - x0 * y2
+            o2 = x0 * y1 - x1 * y0
+            den = max(math.sqrt(_dot(o0, o1, o2, o0, o1, o2)), 1e-300)
+            unit[f, 0] = o0 / den
+            unit[f, 1] = o1 / den
+            unit[f, 2] = o2 / den
+        for k in range(6):
+            f = _PAIRS[k, 0]
+            g = _PAIRS[k, 1]
+            out[t, k] = _dot(unit[f, 0], unit[f, 1], unit[f, 2], unit[g, 0], unit[g, 1], unit[g, 2])
+    return out
+
+
+@nb.njit(**_JIT)
+def enters_tet(points: np.ndarray, tets: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """sculpt.enters_tet: does the ray from each vertex along its direction enter the tet?
+
+    returns : (m, 4) bool
+    """
+    m = tets.shape[0]
+    out = np.empty((m, 4), dtype=np.bool_)
+    e = np.empty((3, 3))
+    for t in range(m):
+        for v in range(4):
+            pv = points[tets[t, v]]
+            k = 0
+            for w in range(4):
+                if w != v:
+                    pw = points[tets[t, w]]
+                    for c in range(3):
+                        e[k, c] = pw[c] - pv[c]
+                    k += 1
+            d = direction[tets[t, v]]
+            c23_0 = e[1, 1] * e[2, 2] - e[1, 2] * e[2, 1]
+            c23_1 = e[1, 2] * e[2, 0] - e[1, 0] * e[2, 2]
+            c23_2 = e[1, 0] * e[2, 1] - e[1, 1] * e[2, 0]
+            c31_0 = e[2, 1] * e[0, 2] - e[2, 2] * e[0, 1]
+            c31_1 = e[2, 2] * e[0, 0] - e[2, 0] * e[0, 2]
+            c31_2 = e[2, 0] * e[0, 1] - e[2, 1] * e[0, 0]
+            c12_0 = e[0, 1] * e[1, 2] - e[0, 2] * e[1, 1]
+            c12_1 = e[0, 2] * e[1, 0] - e[0, 0] * e[1, 2]
+            c12_2 = e[0, 0] * e[1, 1] - e[0, 1] * e[1, 0]
+            det = _dot(e[0, 0], e[0, 1], e[0, 2], c23_0, c23_1, c23_2)
+            sg = 1.0 if det > 0.0 else (-1.0 if det < 0.0 else (0.0 if det == 0.0 else det))
+            l0 = _dot(d[0], d[1], d[2], c23_0, c23_1, c23_2) * sg
+            l1 = _dot(d[0], d[1], d[2], c31_0, c31_1, c31_2) * sg
+            l2 = _dot(d[0], d[1], d[2], c12_0, c12_1, c12_2) * sg
+            out[t, v] = (l0 >= 0.0) and (l1 >= 0.0) and (l2 >= 0.0)
+    return out
+
+
+@nb.njit(**_JIT)
+def radius_edge(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """organize._radius_edge: circumradius over shortest edge of every tet.
+
+    returns : (m,) float
+    """
+    m = tets.shape[0]
+    out = np.empty(m)
+    p = np.empty((4, 3))
+    for t in range(m):
+        for k in range(4):
+            for c in range(3):
+                p[k, c] = points[tets[t, k], c]
+        a0 = p[1, 0] - p[0, 0]
+        a1 = p[1, 1] - p[0, 1]
+        a2 = p[1, 2] - p[0, 2]
+        b0 = p[2, 0] - p[0, 0]
+        b1 = p[2, 1] - p[0, 1]
+        b2 = p[2, 2] - p[0, 2]
+        c0 = p[3, 0] - p[0, 0]
+        c1 = p[3, 1] - p[0, 1]
+        c2 = p[3, 2] - p[0, 2]
+        bc0 = b1 * c2 - b2 * c1
+        bc1 = b2 * c0 - b0 * c2
+        bc2 = b0 * c1 - b1 * c0
+        ca0 = c1 * a2 - c2 * a1
+        ca1 = c2 * a0 - c0 * a2
+        ca2 = c0 * a1 - c1 * a0
+        ab0 = a1 * b2 - a2 * b1
+        ab1 = a2 * b0 - a0 * b2
+        ab2 = a0 * b1 - a1 * b0
+        vol6 = _dot(a0, a1, a2, bc0, bc1, bc2)
+        aa = _dot(a0, a1, a2, a0, a1, a2)
+        bb = _dot(b0, b1, b2, b0, b1, b2)
+        cc = _dot(c0, c1, c2, c0, c1, c2)
+        n0 = aa * bc0 + bb * ca0 + cc * ab0
+        n1 = aa * bc1 + bb * ca1 + cc * ab1
+        n2 = aa * bc2 + bb * ca2 + cc * ab2
+        R = math.sqrt(_dot(n0, n1, n2, n0, n1, n2)) / max(2.0 * abs(vol6), 1e-300)
+        lmin = np.inf
+        for j in range(6):
+            u = _EDGE[j, 0]
+            w = _EDGE[j, 1]
+            e0 = p[w, 0] - p[u, 0]
+            e1 = p[w, 1] - p[u, 1]
+            e2 = p[w, 2] - p[u, 2]
+            ln = math.sqrt(_dot(e0, e1, e2, e0, e1, e2))
+            if j == 0 or ln < lmin:
+                lmin = ln
+        out[t] = R / max(lmin, 1e-300)
+    return out
+
+
+@nb.njit(**_JIT)
+def tet_centroids(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """``points[tets].mean(axis=1)``: ((p0 + p1) + p2) + p3, over 4.
+
+    returns : (m, 3) float
+    """
+    m = tets.shape[0]
+    out = np.empty((m, 3))
+    for t in range(m):
+        for c in range(3):
+            s = points[tets[t, 0], c]
+            s += points[tets[t, 1], c]
+            s += points[tets[t, 2], c]
+            s += points[tets[t, 3], c]
+            out[t, c] = s / 4.0
+    return out
+
+
+@nb.njit(**_JIT)
+def tet_edges(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Length and midpoint of the six edges (EDGE_TABLE order) of every tet.
+
+    returns : lengths (m, 6); midpoints (6 m, 3), ``0.5 (p_b + p_a)`` for edge (a, b)
+    """
+    m = tets.shape[0]
+    length = np.empty((m, 6))
+    mids = np.empty((6 * m, 3))
+    for t in range(m):
+        for j in range(6):
+            a = points[tets[t, _EDGE[j, 0]]]
+            b = points[tets[t, _EDGE[j, 1]]]
+            e0 = b[0] - a[0]
+            e1 = b[1] - a[1]
+            e2 = b[2] - a[2]
+            length[t, j] = math.sqrt(_dot(e0, e1, e2, e0, e1, e2))
+            for c in range(3):
+                mids[6 * t + j, c] = 0.5 * (b[c] + a[c])
+    return length, mids
+
+
+@nb.njit(**_JIT)
+def signed_volumes6(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """delaunay.signed_volumes6: ``det[p1 - p0, p2 - p0, p3 - p0]``.
+
+    returns : (m,) float
+    """
+    m = tets.shape[0]
+    out = np.empty(m)
+    for t in range(m):
+        p0 = points[tets[t, 0]]
+        p1 = points[tets[t, 1]]
+        p2 = points[tets[t, 2]]
+        p3 = points[tets[t, 3]]
+        a0 = p1[0] - p0[0]
+        a1 = p1[1] - p0[1]
+        a2 = p1[2] - p0[2]
+        b0 = p2[0] - p0[0]
+        b1 = p2[1] - p0[1]
+        b2 = p2[2] - p0[2]
+        c0 = p3[0] - p0[0]
+        c1 = p3[1] - p0[1]
+        c2 = p3[2] - p0[2]
+        x0 = b1 * c2 - b2 * c1
+        x1 = b2 * c0 - b0 * c2
+        x2 = b0 * c1 - b1 * c0
+        out[t] = _dot(a0, a1, a2, x0, x1, x2)
+    return out

@@ -1,0 +1,237 @@
+"""The numba kernels of meshing.kernels against the numpy expressions they replace: equal bit
+for bit (``np.array_equal``, not a tolerance), on random and on degenerate lattice meshes."""
+
+import numpy as np
+import pytest
+from scipy.spatial import Delaunay
+
+from meshing import kernels
+from meshing.delaunay import (
+    EDGE_TABLE,
+    FACE_TABLE,
+    _signed_volumes6_numpy,
+    delaunay,
+    face_keys,
+    oriented_boundary_faces,
+)
+from meshing.sculpt import FACE_PAIRS
+
+
+def _cloud(seed, n=400):
+    return np.random.default_rng(seed).random((n, 3))
+
+
+def _lattice():
+    # a BCC lattice: many cospherical point sets (degenerate Delaunay)
+    g = np.stack(np.meshgrid(*[np.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return np.concatenate([g, g + 0.5])
+
+
+CLOUDS = [_cloud(0), _cloud(1, 1500), _lattice()]
+
+
+def _ref_neighbors(tets, n):
+    """Face adjacency from the sorted face keys (numpy)."""
+    keys = face_keys(tets, n).ravel()
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    nbr = np.full(4 * len(tets), -1, dtype=np.int64)
+    pair = np.flatnonzero(ks[1:] == ks[:-1])
+    a, b = order[pair], order[pair + 1]
+    nbr[a] = b // 4
+    nbr[b] = a // 4
+    return nbr.reshape(-1, 4)
+
+
+def _ref_boundary(tets, n):
+    keys = face_keys(tets, n).ravel()
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return (counts[inv] == 1).reshape(-1, 4)
+
+
+@pytest.mark.parametrize("p", CLOUDS)
+def test_face_neighbors_and_qhull_neighbors_match_face_keys(p):
+    t = delaunay(p, min_volume=1e-12)
+    ref = _ref_neighbors(t, len(p))
+    assert np.array_equal(kernels.face_neighbors(t), ref)
+    t2, nbr = delaunay(p, min_volume=1e-12, neighbors=True)
+    assert np.array_equal(t2, t)
+    assert np.array_equal(nbr, ref)
+
+
+@pytest.mark.parametrize("p", CLOUDS)
+def test_boundary_flags_of_subsets(p):
+    t, nbr = delaunay(p, min_volume=1e-12, neighbors=True)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        keep = rng.random(len(t)) < 0.8
+        sub = t[keep]
+        nsub = kernels.sub_neighbors(nbr, keep)
+        assert np.array_equal(nsub, _ref_neighbors(sub, len(p)))
+        alive = rng.random(len(sub)) < 0.9
+        isb, _ = kernels.boundary_flags(nsub, alive)
+        ref = _ref_boundary(sub[alive], len(p))
+        assert np.array_equal(isb[alive], ref)
+        assert not isb[~alive].any()
+
+
+def test_pocket_free():
+    p = _cloud(4, 600)
+    t, nbr = delaunay(p, min_volume=1e-12, neighbors=True)
+    rng = np.random.default_rng(9)
+    alive = rng.random(len(t)) < 0.7
+    isb, ext = kernels.boundary_flags(nbr, alive)
+    assert np.array_equal(ext, isb.any(axis=1))
+    guarded = rng.random((len(t), 4)) < 0.3
+    bvert = np.zeros(len(p), dtype=bool)
+    owner, local = np.nonzero(isb)
+    bvert[t[owner[:, None], FACE_TABLE[local]].ravel()] = True
+    ref = ~(guarded & ~bvert[t]).any(axis=1)
+    assert np.array_equal(kernels.pocket_free(t, isb, guarded, len(p)), ref)
+
+
+@pytest.mark.parametrize("p", CLOUDS)
+def test_face_ids(p):
+    t, nbr = delaunay(p, min_volume=1e-12, neighbors=True)
+    ids, first = kernels.face_ids(nbr)
+    keys = face_keys(t, len(p))
+    # one id per distinct key, and every id's first instance carries that key
+    assert len(first) == len(np.unique(keys))
+    assert np.array_equal(keys.ravel()[first][ids.ravel()], keys.ravel())
+
+
+@pytest.mark.parametrize("p", CLOUDS)
+def test_unique_edges(p):
+    t = delaunay(p, min_volume=1e-12)
+    n = len(p)
+    e = np.sort(t[:, EDGE_TABLE].reshape(-1, 2), axis=1)
+    ukey, inv = np.unique(e[:, 0] * n + e[:, 1], return_inverse=True)
+    edges, inverse = kernels.unique_edges(t, n)
+    assert np.array_equal(edges, np.stack([ukey // n, ukey % n], axis=1))
+    assert np.array_equal(inverse, inv.reshape(-1, 6))
+
+
+def test_manifold_defects():
+    from meshing.sculpt import _boundary, nonmanifold_edge_fans, nonmanifold_vertex_fans
+
+    p = _lattice()
+    t = delaunay(p, min_volume=1e-12)
+    c = p[t].mean(axis=1)
+    n = len(p)
+    rng = np.random.default_rng(5)
+    seen = set()
+    for trial in range(40):
+        # random blobs of tets: manifold or not
+        centres = p[rng.integers(0, n, 1 + trial % 3)]
+        r = rng.uniform(0.8, 2.0)
+        d = np.min(np.linalg.norm(c[:, None] - centres[None], axis=2), axis=1)
+        sub = t[(d < r) | (rng.random(len(t)) < 0.002 * (trial % 4))]
+        if len(sub) == 0:
+            continue
+        bnd = _boundary(sub, n)
+        bad_e, bad_v = kernels.manifold_defects(bnd[0], n)
+        ref_e = bool(nonmanifold_edge_fans(sub, n, bnd))
+        assert bad_e == ref_e
+        if not ref_e:
+            assert bad_v == bool(nonmanifold_vertex_fans(sub, n, bnd))
+        seen.add((bad_e, bad_v))
+    assert len({e for e, _ in seen}) == 2 and len({v for e, v in seen if not e}) == 2
+
+
+@pytest.mark.parametrize("p", CLOUDS)
+def test_force_kernels_bitwise(p):
+    from meshing.forces import (
+        EDGE_EDGE_REST,
+        VERTEX_FACE_REST,
+        _edge_edge_force_numpy,
+        _edge_force_numpy,
+        _vertex_face_force_numpy,
+    )
+
+    rng = np.random.default_rng(7)
+    p = p + 0.01 * rng.standard_normal(p.shape)
+    t = delaunay(p, min_volume=1e-12)
+    edges, _ = kernels.unique_edges(t, len(p))
+    rest_e = 0.3 + rng.random(len(edges))
+    rest_c = 0.3 + rng.random(len(t))
+    assert np.array_equal(
+        kernels.edge_force_sum(p, edges, rest_e), _edge_force_numpy(p, edges, rest_e)
+    )
+    assert np.array_equal(
+        kernels.edge_edge_force_sum(p, t, rest_c, EDGE_EDGE_REST),
+        _edge_edge_force_numpy(p, t, rest_c),
+    )
+    assert np.array_equal(
+        kernels.vertex_face_force_sum(p, t, rest_c, VERTEX_FACE_REST),
+        _vertex_face_force_numpy(p, t, rest_c),
+    )
+
+
+@pytest.mark.parametrize("p", CLOUDS)
+def test_geometry_kernels_bitwise(p):
+    from meshing.organize import _radius_edge_numpy
+    from meshing.sculpt import _enters_tet_numpy
+
+    rng = np.random.default_rng(11)
+    p = p + 0.05 * rng.standard_normal(p.shape)
+    t = np.ascontiguousarray(Delaunay(p).simplices, dtype=np.int64)  # both orientations
+    # the dihedral cosines of sculpt.dihedral_extremes
+    q = p[t]
+    normals = np.empty((len(t), 4, 3))
+    for f in range(4):
+        a, b, c = (q[:, k] for k in FACE_TABLE[f])
+        normals[:, f] = np.cross(b - a, c - a)
+    norms = np.sqrt(np.einsum("mfi,mfi->mf", normals, normals))
+    unit = normals / np.maximum(norms, 1e-300)[..., None]
+    cosang = np.einsum("mpi,mpi->mp", unit[:, FACE_PAIRS[:, 0]], unit[:, FACE_PAIRS[:, 1]])
+    assert np.array_equal(kernels.dihedral_cosines(p, t), cosang)
+    d = rng.standard_normal(p.shape)
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    assert np.array_equal(kernels.enters_tet(p, t, d), _enters_tet_numpy(p, t, d))
+    assert np.array_equal(kernels.radius_edge(p, t), _radius_edge_numpy(p, t))
+    assert np.array_equal(kernels.signed_volumes6(p, t), _signed_volumes6_numpy(p, t))
+    assert np.array_equal(kernels.tet_centroids(p, t), p[t].mean(axis=1))
+    q = p[t]
+    e = q[:, EDGE_TABLE[:, 1]] - q[:, EDGE_TABLE[:, 0]]
+    length, mids = kernels.tet_edges(p, t)
+    assert np.array_equal(length, np.sqrt(np.einsum("...i,...i->...", e, e)))
+    ref = 0.5 * (q[:, EDGE_TABLE[:, 1]] + q[:, EDGE_TABLE[:, 0]])
+    assert np.array_equal(mids, ref.reshape(-1, 3))
+
+
+def test_oriented_boundary_faces_from_neighbors():
+    p = _cloud(2, 800)
+    t, nbr = delaunay(p, min_volume=1e-12, neighbors=True)
+    f1, o1 = oriented_boundary_faces(t, nbr < 0)
+    f2, o2 = oriented_boundary_faces(t, _ref_boundary(t, len(p)))
+    assert np.array_equal(f1, f2) and np.array_equal(o1, o2)
+
+
+def test_nonmanifold_edge_fans_against_a_scan():
+    from meshing.sculpt import _boundary, _components, nonmanifold_edge_fans
+
+    p = _lattice()
+    t = delaunay(p, min_volume=1e-12)
+    n = len(p)
+    rng = np.random.default_rng(8)
+    checked = 0
+    for _ in range(10):
+        sub = t[rng.random(len(t)) < 0.3]
+        faces, _ = _boundary(sub, n)
+        e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        key, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+        ref = []
+        for k in key[counts > 2]:
+            a, b = divmod(int(k), n)
+            ts = np.flatnonzero((sub == a).any(axis=1) & (sub == b).any(axis=1))
+            others = np.sort(sub[ts][(sub[ts] != a) & (sub[ts] != b)].reshape(-1, 2), axis=1)
+            ids, inv = np.unique(others.ravel(), return_inverse=True)
+            inv = inv.reshape(-1, 2)
+            labels = _components(len(ids), inv[:, 0], inv[:, 1])[inv[:, 0]]
+            ref.append([ts[labels == lab] for lab in np.unique(labels)])
+        got = nonmanifold_edge_fans(sub, n)
+        assert len(got) == len(ref)
+        for g, r in zip(got, ref, strict=True):
+            assert all(np.array_equal(x, y) for x, y in zip(g, r, strict=True))
+        checked += len(ref)
+    assert checked > 0
