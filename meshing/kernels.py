@@ -705,3 +705,196 @@ def signed_volumes6(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
         x2 = b0 * c1 - b1 * c0
         out[t] = _dot(a0, a1, a2, x0, x1, x2)
     return out
+
+
+# --------------------------------------------------------------------------- rule II
+
+
+@nb.njit(**_JIT)
+def face_triples(tets: np.ndarray, where: np.ndarray) -> np.ndarray:
+    """The sorted vertex triples of the faces ``where = 4 t + f``.
+
+    returns : (k, 3) int64
+    """
+    out = np.empty((where.shape[0], 3), dtype=np.int64)
+    for i in range(where.shape[0]):
+        t = where[i] // 4
+        f = where[i] % 4
+        a, b, c = _sort3(tets[t, _FACE[f, 0]], tets[t, _FACE[f, 1]], tets[t, _FACE[f, 2]])
+        out[i, 0] = a
+        out[i, 1] = b
+        out[i, 2] = c
+    return out
+
+
+@nb.njit(**_JIT)
+def bridge_samples(points: np.ndarray, faces: np.ndarray, ts: np.ndarray):
+    """The samples of rule II (sculpt.face_vertex_marks): for each face vertex the points
+    ``x + t (c - x)`` towards the incentre ``c``, and the incentres.
+
+    faces : (k, 3) int64; ts : (s,) float
+    returns : samples (3 s k, 3) ordered [face][vertex][t]; incentres (k, 3)
+    """
+    k = faces.shape[0]
+    ns = ts.shape[0]
+    seg = np.empty((3 * ns * k, 3))
+    inc = np.empty((k, 3))
+    side = np.empty(3)
+    for i in range(k):
+        for j in range(3):
+            a = points[faces[i, (j + 1) % 3]]
+            b = points[faces[i, (j + 2) % 3]]
+            d0 = a[0] - b[0]
+            d1 = a[1] - b[1]
+            d2 = a[2] - b[2]
+            side[j] = math.sqrt(_dot(d0, d1, d2, d0, d1, d2))
+        den = max((side[0] + side[1]) + side[2], 1e-300)
+        for c in range(3):
+            acc = 0.0  # np.einsum("kj,kji->ki"): a sequential sum into the zeroed output
+            for j in range(3):
+                acc += side[j] * points[faces[i, j], c]
+            inc[i, c] = acc / den
+        for j in range(3):
+            x = points[faces[i, j]]
+            for q in range(ns):
+                row = (3 * i + j) * ns + q
+                for c in range(3):
+                    seg[row, c] = x[c] + ts[q] * (inc[i, c] - x[c])
+    return seg, inc
+
+
+@nb.njit(**_JIT)
+def bridge_from_marks(tets: np.ndarray, ids: np.ndarray, marks: np.ndarray) -> np.ndarray:
+    """Rule II from the face marks: a tet is a bridge when one of its vertices has 3 marks
+    (one per face it lies on) or at least two vertices have 2 or more.
+
+    tets : (m, 4) int64; ids : (m, 4) int64, face id of each face
+    marks : (nf, 3) bool, per face id, one flag per vertex of the sorted triple
+    returns : (m,) bool
+    """
+    m = tets.shape[0]
+    out = np.zeros(m, dtype=np.bool_)
+    count = np.empty(4, dtype=np.int64)
+    for t in range(m):
+        count[:] = 0
+        for f in range(4):
+            s0, s1, _ = _sort3(tets[t, _FACE[f, 0]], tets[t, _FACE[f, 1]], tets[t, _FACE[f, 2]])
+            fid = ids[t, f]
+            for j in range(3):
+                v = tets[t, _FACE[f, j]]
+                pos = 0 if v == s0 else (1 if v == s1 else 2)
+                if marks[fid, pos]:
+                    count[_FACE[f, j]] += 1
+        three = False
+        two = 0
+        for v in range(4):
+            if count[v] == 3:
+                three = True
+            if count[v] >= 2:
+                two += 1
+        out[t] = three or two >= 2
+    return out
+
+
+@nb.njit(**_JIT)
+def unknown_faces(ids: np.ndarray, rows: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """The face ids of the tets ``rows`` not yet ``known``, each once; marks them known.
+
+    returns : (j,) int64, in order of first appearance
+    """
+    out = np.empty(4 * rows.shape[0], dtype=np.int64)
+    k = 0
+    for r in range(rows.shape[0]):
+        for f in range(4):
+            i = ids[rows[r], f]
+            if not known[i]:
+                known[i] = True
+                out[k] = i
+                k += 1
+    return out[:k]
+
+
+# --------------------------------------------------------------------------- sculpting
+
+
+@nb.njit(**_JIT)
+def _row_max(a: np.ndarray, t: int) -> float:
+    # ndarray.max: the largest entry, NaN if there is one
+    best = a[t, 0]
+    for j in range(1, a.shape[1]):
+        v = a[t, j]
+        if v > best or v != v:
+            best = v
+            if v != v:
+                break
+    return best
+
+
+@nb.njit(**_JIT)
+def sculpt_candidates(
+    tets: np.ndarray,
+    elen: np.ndarray,
+    hmid: np.ndarray,
+    dist_c: np.ndarray,
+    sc: np.ndarray,
+    dv: np.ndarray,
+    sv: np.ndarray,
+    eps_hat: float,
+    near_rel: float,
+):
+    """The candidate flags of sculpt.sculpt_adjacency, tet by tet.
+
+    tets : (m, 4); elen, hmid : (m, 6) edge lengths and M f at the edge midpoints
+    dist_c, sc : (m,) signed distance estimate and M f at the centroids
+    dv, sv : (n,) signed distance estimate and M f at the vertices
+    returns : shallow, near, reach (m,) bool::
+
+        rho = max(elen / hmid); shallow = dist_c > -eps_hat sc max(1, rho)
+        near = any(dv > -near_rel sv) | (dist_c > -near_rel sc)
+        reach = any(dv > -1.1 max(elen))
+    """
+    m = tets.shape[0]
+    shallow = np.empty(m, dtype=np.bool_)
+    near = np.empty(m, dtype=np.bool_)
+    reach = np.empty(m, dtype=np.bool_)
+    ratio = np.empty((1, 6))
+    for t in range(m):
+        for j in range(6):
+            ratio[0, j] = elen[t, j] / hmid[t, j]
+        rho = _row_max(ratio, 0)
+        grow = rho if (rho > 1.0 or rho != rho) else 1.0
+        shallow[t] = dist_c[t] > -eps_hat * sc[t] * grow
+        far = -1.1 * _row_max(elen, t)
+        nr = False
+        rc = False
+        for k in range(4):
+            v = tets[t, k]
+            if dv[v] > -near_rel * sv[v]:
+                nr = True
+            if dv[v] > far:
+                rc = True
+        near[t] = nr or dist_c[t] > -near_rel * sc[t]
+        reach[t] = rc
+    return shallow, near, reach
+
+
+@nb.njit(**_JIT)
+def guarded_vertices(
+    tets: np.ndarray,
+    deep_v: np.ndarray,
+    enters: np.ndarray,
+    dv: np.ndarray,
+    sv: np.ndarray,
+    limit: float,
+) -> np.ndarray:
+    """``(deep_v[tets] & ~enters) | (dv[tets] < -limit * sv[tets])``.
+
+    returns : (m, 4) bool
+    """
+    m = tets.shape[0]
+    out = np.empty((m, 4), dtype=np.bool_)
+    for t in range(m):
+        for k in range(4):
+            v = tets[t, k]
+            out[t, k] = (deep_v[v] and not enters[t, k]) or dv[v] < -limit * sv[v]
+    return out

@@ -21,7 +21,7 @@ import numpy as np
 
 from meshing import kernels
 from meshing._typing import FloatArray, IntArray
-from meshing.delaunay import FACE_TABLE, oriented_boundary_faces, tet_neighbors
+from meshing.delaunay import oriented_boundary_faces, tet_neighbors
 
 BRIDGE_SAMPLES = np.array([0.25, 0.5, 0.75])
 """Samples on the segment from a face vertex to the incentre (the incentre itself, t = 1,
@@ -87,13 +87,8 @@ def face_vertex_marks(points: FloatArray, faces: IntArray, value: Callable) -> I
     k = len(faces)
     if k == 0:
         return np.zeros((0, 3), dtype=bool)
-    fv = points[faces]  # (k, 3, 3)
-    # the side opposite vertex j lies between the other two
-    side = _norm(fv[:, [1, 2, 0]] - fv[:, [2, 0, 1]])  # (k, 3)
-    incentre = np.einsum("kj,kji->ki", side, fv) / np.maximum(side.sum(axis=1), 1e-300)[:, None]
-    t = BRIDGE_SAMPLES[None, None, :, None]
-    seg = fv[:, :, None, :] + t * (incentre[:, None, None, :] - fv[:, :, None, :])
-    u_seg = value(seg.reshape(-1, 3)).reshape(k, 3, len(BRIDGE_SAMPLES))
+    seg, incentre = kernels.bridge_samples(_f64(points), _i64(faces), BRIDGE_SAMPLES)
+    u_seg = value(seg).reshape(k, 3, len(BRIDGE_SAMPLES))
     u_inc = value(incentre)
     return (u_seg > 0.0).any(axis=2) | (u_inc > 0.0)[:, None]
 
@@ -115,19 +110,11 @@ def bridge_flags(
         return np.zeros(0, dtype=bool)
     if neighbors is None:
         neighbors = tet_neighbors(tets)
+    tets = _i64(tets)
     ids, first = kernels.face_ids(_i64(neighbors))
-    tri = np.sort(tets[:, FACE_TABLE], axis=2).reshape(-1, 3)  # (4m, 3) sorted triples
     # u is evaluated point by point, so the order of the distinct faces does not matter
-    marks = face_vertex_marks(points, tri[first], value)[ids.ravel()].reshape(m, 4, 3)
-    count = np.zeros((m, 4), dtype=np.int64)
-    for f in range(4):
-        # the tet's local vertices of face f, and where each sits in the sorted triple
-        glob = tets[:, FACE_TABLE[f]]  # (m, 3)
-        srt = tri.reshape(m, 4, 3)[:, f]
-        for j in range(3):
-            pos = (srt == glob[:, j : j + 1]).argmax(axis=1)
-            count[:, FACE_TABLE[f, j]] += marks[np.arange(m), f, pos]
-    return (count == 3).any(axis=1) | ((count >= 2).sum(axis=1) >= 2)
+    marks = face_vertex_marks(points, kernels.face_triples(tets, first), value)
+    return kernels.bridge_from_marks(tets, ids, marks)
 
 
 def enters_tet(points: FloatArray, tets: IntArray, direction: FloatArray) -> IntArray:
@@ -220,17 +207,20 @@ def sculpt_adjacency(
     dist_c = uc / np.maximum(gcn, 1e-300)
 
     elen, mids = kernels.tet_edges(points, T)  # (m, 6), (6 m, 3)
-    rho = (elen / size(mids).reshape(m, 6)).max(axis=1)
+    hmid = _f64(size(mids)).reshape(m, 6)
 
     gvn = np.maximum(_norm(gv), 1e-300)
     dv = uv / gvn  # signed distance estimate at the vertices
     deep_v = uv < -eps_hat * sv * gvn
-    maxlen = elen.max(axis=1)
 
-    # Candidates: tets that some rule could remove (all others are too deep for II-V).
-    shallow = dist_c > -eps_hat * sc * np.maximum(1.0, rho)
-    near = (dv[T] > -FLAT_NEAR * sv[T]).any(axis=1) | (dist_c > -FLAT_NEAR * sc)
-    reach = (dv[T] > -1.1 * maxlen[:, None]).any(axis=1)
+    # Candidates: tets that some rule could remove (all others are too deep for II-V):
+    # shallow = dist_c > -eps_hat sc max(1, rho) with rho = max(elen / M f(mid)),
+    # near = any(dv[T] > -FLAT_NEAR sv[T]) | (dist_c > -FLAT_NEAR sc),
+    # reach = any(dv[T] > -1.1 max(elen))
+    sv = _f64(sv)
+    shallow, near, reach = kernels.sculpt_candidates(
+        T, elen, hmid, _f64(dist_c), _f64(sc), _f64(dv), sv, float(eps_hat), FLAT_NEAR
+    )
     cand = shallow | near | reach
 
     # Bridge flags are computed lazily, for the tets that are external in some pass.
@@ -244,7 +234,7 @@ def sculpt_adjacency(
     # (m, 4): removing the tet would expose this vertex wrongly: deep with an outward
     # direction that misses the tet (D13), or deeper than EXPOSE_LIMIT M f whatever its
     # direction (a dent no later projection repairs without distortion)
-    guarded = (deep_v[T] & ~enters) | (dv[T] < -EXPOSE_LIMIT * sv[T])
+    guarded = kernels.guarded_vertices(T, deep_v, enters, dv, sv, EXPOSE_LIMIT)
 
     dmin, dmax = np.full(m, 90.0), np.full(m, 90.0)
     idx = np.flatnonzero(near)
@@ -252,6 +242,10 @@ def sculpt_adjacency(
     flat = (dmin < FLAT_MIN_DIHEDRAL) | (dmax > FLAT_MAX_DIHEDRAL)
 
     alive = np.ones(m, dtype=bool)
+    # rule II's marks, per distinct face (a face can turn up in two passes: once per tet)
+    fid, first = kernels.face_ids(nbr)
+    marks = np.zeros((len(first), 3), dtype=bool)
+    marked = np.zeros(len(first), dtype=bool)
 
     def external() -> tuple[IntArray, IntArray]:
         return kernels.boundary_flags(nbr, alive)
@@ -264,9 +258,9 @@ def sculpt_adjacency(
         _, ext = external()
         todo = np.flatnonzero(ext & ~bridge_known)
         if len(todo):
-            sub = np.zeros(m, dtype=bool)
-            sub[todo] = True
-            bridge[todo] = bridge_flags(points, T[todo], f, kernels.sub_neighbors(nbr, sub))
+            new = kernels.unknown_faces(fid, todo, marked)
+            marks[new] = face_vertex_marks(points, kernels.face_triples(T, first[new]), f)
+            bridge[todo] = kernels.bridge_from_marks(T[todo], fid[todo], marks)
             bridge_known[todo] = True
         rm = ext & bridge
         n_bridge = int(rm.sum())

@@ -235,3 +235,77 @@ def test_nonmanifold_edge_fans_against_a_scan():
             assert all(np.array_equal(x, y) for x, y in zip(g, r, strict=True))
         checked += len(ref)
     assert checked > 0
+
+
+def _bridge_reference(points, tets, value):
+    """Rule II as it was written in numpy (np.unique of the face keys, argmax positions)."""
+    from meshing.sculpt import BRIDGE_SAMPLES
+
+    m = len(tets)
+    n = int(tets.max()) + 1
+    tri = np.sort(tets[:, FACE_TABLE], axis=2).reshape(-1, 3)
+    key = (tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2]
+    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    faces = tri[first]
+    fv = points[faces]
+    side = np.sqrt(np.einsum("...i,...i->...", *(2 * [fv[:, [1, 2, 0]] - fv[:, [2, 0, 1]]])))
+    incentre = np.einsum("kj,kji->ki", side, fv) / np.maximum(side.sum(axis=1), 1e-300)[:, None]
+    t = BRIDGE_SAMPLES[None, None, :, None]
+    seg = fv[:, :, None, :] + t * (incentre[:, None, None, :] - fv[:, :, None, :])
+    u_seg = value(seg.reshape(-1, 3)).reshape(len(faces), 3, len(BRIDGE_SAMPLES))
+    u_inc = value(incentre)
+    marks = ((u_seg > 0.0).any(axis=2) | (u_inc > 0.0)[:, None])[inv].reshape(m, 4, 3)
+    count = np.zeros((m, 4), dtype=np.int64)
+    for f in range(4):
+        glob = tets[:, FACE_TABLE[f]]
+        srt = np.sort(glob, axis=1)
+        for j in range(3):
+            pos = (srt == glob[:, j : j + 1]).argmax(axis=1)
+            count[:, FACE_TABLE[f, j]] += marks[np.arange(m), f, pos]
+    return (count == 3).any(axis=1) | ((count >= 2).sum(axis=1) >= 2), seg.reshape(-1, 3), incentre
+
+
+@pytest.mark.parametrize("p", CLOUDS)
+def test_bridge_flags_and_samples(p):
+    from meshing.sculpt import BRIDGE_SAMPLES, bridge_flags
+
+    p = p / p.max()
+
+    def value(x):  # a wavy surface through the cloud: many marked faces
+        return x[:, 2] - 0.5 - 0.2 * np.sin(9.0 * x[:, 0]) * np.cos(7.0 * x[:, 1])
+
+    t = delaunay(p, min_volume=1e-12)
+    ref, seg, inc = _bridge_reference(p, t, value)
+    assert 0 < ref.sum() < len(t)
+    assert np.array_equal(bridge_flags(p, t, value), ref)
+    tri = np.unique(np.sort(t[:, FACE_TABLE], axis=2).reshape(-1, 3), axis=0)
+    assert len(tri) == len(inc)  # same (sorted) face order as the reference's np.unique
+    got_seg, got_inc = kernels.bridge_samples(p, tri, BRIDGE_SAMPLES)
+    assert np.array_equal(got_seg, seg) and np.array_equal(got_inc, inc)
+
+
+def test_sculpt_candidates_and_guards():
+    rng = np.random.default_rng(12)
+    p = _cloud(5, 700)
+    t = delaunay(p, min_volume=1e-12)
+    m, n = len(t), len(p)
+    elen = rng.random((m, 6))
+    hmid = 0.2 + rng.random((m, 6))
+    elen[3, 2] = np.nan  # NaN propagates through the maxima as in ndarray.max
+    dist_c = rng.standard_normal(m) * 0.3
+    sc = 0.5 + rng.random(m)
+    dv = rng.standard_normal(n) * 0.3
+    sv = 0.5 + rng.random(n)
+    eps_hat, near_rel = 0.1, 0.25
+    rho = (elen / hmid).max(axis=1)
+    maxlen = elen.max(axis=1)
+    shallow = dist_c > -eps_hat * sc * np.maximum(1.0, rho)
+    near = (dv[t] > -near_rel * sv[t]).any(axis=1) | (dist_c > -near_rel * sc)
+    reach = (dv[t] > -1.1 * maxlen[:, None]).any(axis=1)
+    got = kernels.sculpt_candidates(t, elen, hmid, dist_c, sc, dv, sv, eps_hat, near_rel)
+    for a, b in zip(got, (shallow, near, reach), strict=True):
+        assert np.array_equal(a, b)
+    deep_v = rng.random(n) < 0.3
+    enters = rng.random((m, 4)) < 0.5
+    ref = (deep_v[t] & ~enters) | (dv[t] < -0.4 * sv[t])
+    assert np.array_equal(kernels.guarded_vertices(t, deep_v, enters, dv, sv, 0.4), ref)
