@@ -8,7 +8,8 @@ holds every kernel to its numpy reference.
 - adjacency: :func:`face_neighbors` (hash of the sorted face triples, for tets that do not
   come from Qhull), :func:`sub_neighbors` (the neighbours of a subset of tets),
   :func:`boundary_flags` (a face is on the boundary of the alive tets iff its neighbour is
-  missing or dead), :func:`face_ids` (one id per distinct face), :func:`unique_edges`
+  missing or dead; :func:`remove_tets` keeps it up to date as tets go), :func:`face_ids`
+  (one id per distinct face), :func:`unique_edges`
   (sorted unique edges and each tet edge's index, without sorting all ``6 m`` keys),
   :func:`manifold_defects` (does the boundary have an edge of more than two faces, or a
   vertex whose faces form more than one fan);
@@ -140,25 +141,6 @@ def boundary_flags(nbr: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 @nb.njit(**_JIT)
-def pocket_free(tets: np.ndarray, isb: np.ndarray, guarded: np.ndarray, n_points: int):
-    """Tets none of whose guarded vertices is off the flagged faces: removing them exposes
-    no guarded vertex (``~(guarded & ~bvert[tets]).any(axis=1)``).
-
-    tets : (m, 4) int64; isb, guarded : (m, 4) bool
-    returns : (m,) bool
-    """
-    bvert = face_vertex_mask(tets, isb, n_points)
-    m = tets.shape[0]
-    out = np.ones(m, dtype=np.bool_)
-    for t in range(m):
-        for k in range(4):
-            if guarded[t, k] and not bvert[tets[t, k]]:
-                out[t] = False
-                break
-    return out
-
-
-@nb.njit(**_JIT)
 def face_ids(nbr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One id per distinct face, numbered in the order of first appearance (tet, local face).
 
@@ -187,22 +169,6 @@ def face_ids(nbr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                 else:
                     ids[t, f] = ids[o, g]
     return ids, first[:nf]
-
-
-@nb.njit(**_JIT)
-def face_vertex_mask(tets: np.ndarray, isb: np.ndarray, n_points: int) -> np.ndarray:
-    """The vertices of the flagged faces.
-
-    tets : (m, 4) int64; isb : (m, 4) bool, face f opposite local vertex f
-    returns : (n_points,) bool
-    """
-    out = np.zeros(n_points, dtype=np.bool_)
-    for t in range(tets.shape[0]):
-        for f in range(4):
-            if isb[t, f]:
-                for j in range(3):
-                    out[tets[t, _FACE[f, j]]] = True
-    return out
 
 
 @nb.njit(**_JIT)
@@ -897,4 +863,76 @@ def guarded_vertices(
         for k in range(4):
             v = tets[t, k]
             out[t, k] = (deep_v[v] and not enters[t, k]) or dv[v] < -limit * sv[v]
+    return out
+
+
+@nb.njit(**_JIT)
+def boundary_vertex_counts(tets: np.ndarray, isb: np.ndarray, n_points: int) -> np.ndarray:
+    """How many flagged faces each vertex lies on.
+
+    returns : (n_points,) int64
+    """
+    out = np.zeros(n_points, dtype=np.int64)
+    for t in range(tets.shape[0]):
+        for f in range(4):
+            if isb[t, f]:
+                for j in range(3):
+                    out[tets[t, _FACE[f, j]]] += 1
+    return out
+
+
+@nb.njit(**_JIT)
+def remove_tets(tets, nbr, alive, isb, ext, bcount, gone) -> bool:
+    """Kill the alive tets ``gone`` and update the boundary state in place: the flags
+    ``isb``, ``ext`` of :func:`boundary_flags` and the counts of :func:`boundary_vertex_counts`
+    (the faces of the dead tets leave the boundary, the faces of their alive neighbours across
+    them join it).
+
+    returns : False when the adjacency is not mutual (then the state must be recomputed)
+    """
+    for i in range(gone.shape[0]):
+        t = gone[i]
+        alive[t] = False
+        ext[t] = False
+        for f in range(4):
+            if isb[t, f]:
+                isb[t, f] = False
+                for j in range(3):
+                    bcount[tets[t, _FACE[f, j]]] -= 1
+    for i in range(gone.shape[0]):
+        t = gone[i]
+        for f in range(4):
+            o = nbr[t, f]
+            if o < 0 or not alive[o]:
+                continue
+            g = 0
+            while g < 4 and nbr[o, g] != t:
+                g += 1
+            if g == 4:
+                return False
+            if not isb[o, g]:
+                isb[o, g] = True
+                ext[o] = True
+                for j in range(3):
+                    bcount[tets[o, _FACE[g, j]]] += 1
+    return True
+
+
+@nb.njit(**_JIT)
+def removable(tets, ext, cond, guarded, bcount) -> np.ndarray:
+    """``ext & cond & pocket_free``: external tets meeting ``cond`` whose removal exposes no
+    guarded vertex (every guarded vertex already lies on a boundary face).
+
+    returns : (m,) bool
+    """
+    m = tets.shape[0]
+    out = np.zeros(m, dtype=np.bool_)
+    for t in range(m):
+        if ext[t] and cond[t]:
+            ok = True
+            for k in range(4):
+                if guarded[t, k] and bcount[tets[t, k]] == 0:
+                    ok = False
+                    break
+            out[t] = ok
     return out

@@ -247,15 +247,20 @@ def sculpt_adjacency(
     marks = np.zeros((len(first), 3), dtype=bool)
     marked = np.zeros(len(first), dtype=bool)
 
-    def external() -> tuple[IntArray, IntArray]:
-        return kernels.boundary_flags(nbr, alive)
+    # the boundary of the alive tets, updated as tets go: boundary face flags, external tets,
+    # and how many boundary faces each vertex lies on (a removal is pocket free when each of
+    # the tet's guarded vertices is on one already)
+    isb, ext = kernels.boundary_flags(nbr, alive)
+    bcount = kernels.boundary_vertex_counts(T, isb, n)
 
-    def pocket_free(isb: IntArray) -> IntArray:
-        return kernels.pocket_free(T, isb, guarded, n)
+    def remove(rm: IntArray) -> None:
+        nonlocal isb, ext, bcount
+        if not kernels.remove_tets(T, nbr, alive, isb, ext, bcount, np.flatnonzero(rm)):
+            isb, ext = kernels.boundary_flags(nbr, alive)
+            bcount = kernels.boundary_vertex_counts(T, isb, n)
 
     while True:
         stats.passes += 1
-        _, ext = external()
         todo = np.flatnonzero(ext & ~bridge_known)
         if len(todo):
             new = kernels.unknown_faces(fid, todo, marked)
@@ -264,18 +269,16 @@ def sculpt_adjacency(
             bridge_known[todo] = True
         rm = ext & bridge
         n_bridge = int(rm.sum())
-        alive[rm] = False
-        isb, ext = external()
-        rm = ext & shallow & pocket_free(isb)
+        remove(rm)
+        rm = kernels.removable(T, ext, shallow, guarded, bcount)
         n_shallow = int(rm.sum())
-        alive[rm] = False
+        remove(rm)
         stats.bridge += n_bridge
         stats.shallow += n_shallow
         if n_bridge == 0 and n_shallow == 0:
             break
 
-    isb, ext = external()
-    rm = ext & flat & near & pocket_free(isb)
+    rm = kernels.removable(T, ext, flat & near, guarded, bcount)
     stats.flat = int(rm.sum())
     alive[rm] = False
     kept, kept_nbr = repair_manifold(

@@ -75,19 +75,29 @@ def test_boundary_flags_of_subsets(p):
         assert not isb[~alive].any()
 
 
-def test_pocket_free():
+def test_incremental_boundary_and_pocket_free():
     p = _cloud(4, 600)
     t, nbr = delaunay(p, min_volume=1e-12, neighbors=True)
+    n = len(p)
     rng = np.random.default_rng(9)
-    alive = rng.random(len(t)) < 0.7
+    alive = np.ones(len(t), dtype=bool)
     isb, ext = kernels.boundary_flags(nbr, alive)
-    assert np.array_equal(ext, isb.any(axis=1))
+    bcount = kernels.boundary_vertex_counts(t, isb, n)
     guarded = rng.random((len(t), 4)) < 0.3
-    bvert = np.zeros(len(p), dtype=bool)
-    owner, local = np.nonzero(isb)
-    bvert[t[owner[:, None], FACE_TABLE[local]].ravel()] = True
-    ref = ~(guarded & ~bvert[t]).any(axis=1)
-    assert np.array_equal(kernels.pocket_free(t, isb, guarded, len(p)), ref)
+    for _ in range(6):
+        # the external tets, half of them; and some that are no longer alive
+        rm = ext & (rng.random(len(t)) < 0.5)
+        assert kernels.remove_tets(t, nbr, alive, isb, ext, bcount, np.flatnonzero(rm))
+        ref_isb, ref_ext = kernels.boundary_flags(nbr, alive)
+        assert np.array_equal(isb, ref_isb) and np.array_equal(ext, ref_ext)
+        assert np.array_equal(isb[alive], _ref_boundary(t[alive], n))
+        assert np.array_equal(bcount, kernels.boundary_vertex_counts(t, isb, n))
+        bvert = np.zeros(n, dtype=bool)
+        owner, local = np.nonzero(isb)
+        bvert[t[owner[:, None], FACE_TABLE[local]].ravel()] = True
+        cond = rng.random(len(t)) < 0.7
+        ref = ext & cond & ~(guarded & ~bvert[t]).any(axis=1)
+        assert np.array_equal(kernels.removable(t, ext, cond, guarded, bcount), ref)
 
 
 @pytest.mark.parametrize("p", CLOUDS)
