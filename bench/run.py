@@ -103,7 +103,15 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
     after = referee(result.points, result.tets, result.faces, f, feats, h, ref)
     before = after
     if result.organized_points is not None and result.organized_points is not result.points:
-        before = referee(result.organized_points, result.tets, result.faces, f, feats, h, ref)
+        before = referee(
+            result.organized_points,
+            result.organized_tets,
+            result.organized_faces,
+            f,
+            feats,
+            h,
+            ref,
+        )
     org = rep["stages"].get("organize", {})
     return {
         "case": case,
@@ -303,7 +311,7 @@ def write_results(rows: list[dict], out: Path) -> None:
         )
     lines += optimization_table(rows)
     lines += acceptance_table("Acceptance of the core mesher (issue 2)", CHECKS, rows, before=True)
-    lines += ["", "Figures of the self-organized mesh, before the optimize stage (same tets)."]
+    lines += ["", "Figures of the self-organized mesh, before the optimize stage."]
     lines += acceptance_table("Fidelity after optimization (issue 3)", FIDELITY, rows)
     lines += [
         "",

@@ -34,6 +34,7 @@ S-space Hessians ``(m, 9, 9)``, vertex-space element gradients ``(m, 4, 3)`` and
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from meshing._typing import FloatArray
+from meshing.mend import CollapseStats, collapse_pinned_edges
 
 THETA = 0.8
 """Weight of the volume term mu in phi (C9)."""
@@ -649,6 +651,10 @@ class Constraints:
         """(n,) int: degrees of freedom per vertex (3, 2, 1 or 0)."""
         return _NCOL[self.kind]
 
+    def subset(self, keep: np.ndarray) -> Constraints:
+        """The constraints of the vertices ``keep`` (an index array), in that order."""
+        return Constraints(self.kind[keep], self.nref[keep], self.leaf[keep], self.nrm[keep])
+
     def counts(self) -> dict[str, int]:
         corner = (self.kind == FIXED) & (self.nref == 3)
         out = {name: int(np.count_nonzero(self.kind == k)) for k, name in enumerate(KIND_NAMES)}
@@ -675,6 +681,17 @@ def _signed_volumes6(points: FloatArray, tets: np.ndarray) -> FloatArray:
     X = points[tets]
     q = X[:, 1:] - X[:, :1]
     return np.einsum("mi,mi->m", np.cross(q[:, 0], q[:, 1]), q[:, 2])
+
+
+SNAP_KEEP_VOLUME = 0.05
+"""A snap may not shrink a tet below this share of its volume: three vertices of one tet
+snapped onto one crease line make it flat (measured on D6: volume ratio 4e-14, 0/180 degrees,
+which no move of the other vertex can repair)."""
+
+
+def _collapsed(vol6: FloatArray, vol0: FloatArray) -> np.ndarray:
+    """Tets that the snap flipped or flattened: ``vol6 <= SNAP_KEEP_VOLUME * vol0``."""
+    return (vol6 <= SNAP_KEEP_VOLUME * vol0) & (vol0 > 0)
 
 
 def classify_boundary(
@@ -756,8 +773,9 @@ def classify_boundary(
             points[held[ok]] = x[ok]
             nrm[held[ok]] = nn[ok]
             bad = held[~ok]
-        # every snapped vertex of a tet that flipped is a culprit, whichever round moved it
-        flipped = (_signed_volumes6(points, tets) <= 0) & (vol0 > 0)
+        # every snapped vertex of a tet that flipped or collapsed is a culprit, whichever round
+        # moved it
+        flipped = _collapsed(_signed_volumes6(points, tets), vol0)
         moved = np.any(points != x0, axis=1)
         culprits = np.unique(tets[flipped].ravel())
         todo = np.union1d(bad, culprits[moved[culprits]])
@@ -769,7 +787,7 @@ def classify_boundary(
     nref[todo] = 0
     leaf[todo] = -1
     while True:
-        flipped = (_signed_volumes6(points, tets) <= 0) & (vol0 > 0)
+        flipped = _collapsed(_signed_volumes6(points, tets), vol0)
         culprits = np.unique(tets[flipped].ravel())
         culprits = culprits[np.any(points[culprits] != x0[culprits], axis=1)]
         if culprits.size == 0:
@@ -977,15 +995,20 @@ BOUNDARY = ("slip", "fixed")
 
 @dataclass
 class OptimizeResult:
-    """The optimized points (same order and connectivity), JSON-ready statistics and how each
-    vertex was allowed to move.
+    """The optimized points, their tets, JSON-ready statistics and how each vertex was allowed
+    to move. Points and tets are the input's (in the same order) unless pinned short edges were
+    collapsed; ``kept`` maps them back.
 
-    points : (n, 3) float; kind : (n,) int, INTERIOR / FACE / EDGE / FIXED; stats : dict
+    points : (n', 3) float; kind : (n',) int, INTERIOR / FACE / EDGE / FIXED; stats : dict
     """
 
     points: FloatArray
     stats: dict[str, Any]
     kind: np.ndarray | None = None
+    tets: np.ndarray | None = None
+    """The tets over ``points``: the input's unless edges were collapsed."""
+    kept: np.ndarray | None = None
+    """(n',) the input index of each point."""
 
 
 def _sizes(sizing, x: FloatArray) -> FloatArray:
@@ -1264,10 +1287,16 @@ def optimize_mesh(
     method: str = "auto",
     max_iterations: int = 50,
     sharpen: bool = True,
+    collapse: bool = True,
     progress: Callable[[int, int, dict], None] | None = None,
     cancel: Callable[[], bool] | None = None,
 ) -> OptimizeResult:
     """Move the vertices, connectivity fixed, to minimize the distortion functional F.
+
+    With slip boundaries and ``collapse``, short edges from a crease or corner vertex to
+    another boundary vertex are first collapsed (:func:`meshing.mend.collapse_pinned_edges`):
+    no move of a vertex held on its crease repairs the needles they make. That is the only
+    change of connectivity; the result carries the tets it was optimized on.
 
     Phase 1 minimizes F of the paper (with the eps-continuation while tets are inverted) until
     its relative decrease falls below ``SWITCH_FTOL`` (``FTOL`` without sharpening); phase 2
@@ -1297,6 +1326,8 @@ def optimize_mesh(
         ``SHARPEN_ITERATIONS``.
     sharpen : bool
         Run phase 2.
+    collapse : bool
+        Collapse pinned short edges first (slip boundaries only).
     progress : callable ``(iteration, total, info)``, optional
         Called after every iteration; ``info`` has ``phase``, ``min_dihedral``,
         ``max_dihedral``, ``F``, ``eps``, ``inverted``, ``tau``, ``lambda``, ``frozen``.
@@ -1306,8 +1337,10 @@ def optimize_mesh(
     Returns
     -------
     OptimizeResult
-        ``points (n, 3)`` and ``stats``: method, iterations, time_s, F and dihedral extremes and
-        inverted counts before and after, the eps schedule, vertex kinds, stop reason.
+        ``points (n', 3)``, ``tets (m', 4)`` over them (``kept`` (n',): the input index of
+        each point; n' < n only after collapses) and ``stats``: method, iterations, time_s, F
+        and dihedral extremes and inverted counts before and after, the eps schedule, vertex
+        kinds, collapses, stop reason.
     """
     from meshing._typing import as_cells, as_points
     from meshing.errors import MeshingError
@@ -1329,6 +1362,17 @@ def optimize_mesh(
     dmin_before, dmax_before = _dihedral_extremes(Z, tets)
     inverted_before = int(np.count_nonzero(_signed_volumes6(Z, tets) <= 0))
     Z, cons, snap = classify_boundary(f, Z, tets, faces, bmask, size_v, boundary)
+    kept = np.arange(n)
+    collapsed = CollapseStats()
+    if collapse and boundary == "slip" and len(faces):
+        Z, tets, kept = collapse_pinned_edges(
+            Z, tets, cons.nref, f, lambda x: F_SCALE * _sizes(sizing, x), stats=collapsed
+        )
+        if len(kept) < n:
+            cons = cons.subset(kept)
+            points_in, size_v = points_in[kept], size_v[kept]
+            faces, bmask = boundary_vertices(tets, None, len(kept))
+            n, m = Z.shape[0], tets.shape[0]
     system = ReducedSystem(tets, cons.ncol)
     delta = _SEARCH_REL * float(size_v[bmask].max(initial=size_v.max(initial=1.0)))
     u0, g0 = (
@@ -1471,11 +1515,12 @@ def optimize_mesh(
         "eps_schedule": eps_schedule,
         "vertices": cons.counts(),
         "snapping": snap,
+        "collapsed": dataclasses.asdict(collapsed),
         "reduced_dof": system.ndof,
         "hessians_computed": cache.computed,
         "history": history,
     }
-    return OptimizeResult(points=Z, stats=stats, kind=cons.kind.copy())
+    return OptimizeResult(points=Z, stats=stats, kind=cons.kind.copy(), tets=tets, kept=kept)
 
 
 def _finite(x: float) -> float | None:

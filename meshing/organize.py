@@ -42,6 +42,7 @@ from meshing.forces import (
     vertex_face_force,
 )
 from meshing.implicit.project import project
+from meshing.mend import MendStats, mend_boundary
 from meshing.sculpt import SculptStats, dihedral_extremes, sculpt, sculpt_adjacency
 
 log = logging.getLogger(__name__)
@@ -77,6 +78,9 @@ class OrganizeParams:
     and go on for relax_iterations more iterations (once)."""
     refine_tol: float = 0.08
     relax_iterations: int = 20
+    mend_tol: float = 0.08
+    """Final rounds: boundary faces farther than mend_tol * M f from u = 0 are mended by
+    adding the inside tet across them or removing them (:mod:`meshing.mend`; 0: off)."""
     merge_tol: float = 0.0
     """Final rounds: of two vertices closer than merge_tol * M f, one is dropped (0: off)."""
     crease_merge_tol: float | None = None
@@ -308,7 +312,7 @@ def organize(
                     code="domain_too_thin",
                 )
             faces, _ = oriented_boundary_faces(T, T_nbr < 0)
-            edges, _ = unique_edges(T, len(P))
+            edges, _ = unique_edges(T, len(P), inverse=False)
             if check_now:
                 t0 = time.perf_counter()
                 crit = _criteria(
@@ -417,6 +421,8 @@ def organize(
     if stop == "max_iterations" and relax_until is None and P_best is not None:
         P = P_best  # the cap: go on from the positions that failed the least
 
+    mstats = MendStats()
+    timings["mend"] = 0.0
     # Final state: a fresh triangulation of the last positions. Vertices that it exposes
     # off the surface are projected onto it (or, when deeper than FINAL_DROP M f, dropped),
     # and the triangulation is redone, until every boundary vertex meets the final tolerance.
@@ -429,6 +435,10 @@ def organize(
         t0 = time.perf_counter()
         T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats)
         timings["sculpt"] += time.perf_counter() - t0
+        if params.mend_tol > 0:
+            t0 = time.perf_counter()
+            T = mend_boundary(P, T_all, T, f, size, tol=params.mend_tol, stats=mstats)
+            timings["mend"] += time.perf_counter() - t0
         isb = boundary_face_mask(T, len(P))
         faces, _ = oriented_boundary_faces(T, isb)
         bverts = np.unique(faces)
@@ -478,6 +488,8 @@ def organize(
             "flat": sstats.flat,
             "manifold_repair": sstats.manifold_repair,
             "passes": sstats.passes,
+            "mend_added": mstats.added,
+            "mend_removed": mstats.removed,
         },
     )
 

@@ -52,7 +52,10 @@ class MeshResult:
     report: dict[str, Any]
     job: MeshJob
     organized_points: FloatArray | None = None
-    """The vertices as the self-organization left them (same tets), before the optimize stage."""
+    """The self-organized mesh, before the optimize stage (which moves the vertices and may
+    collapse pinned short edges): its points, tets and boundary faces."""
+    organized_tets: IntArray | None = None
+    organized_faces: IntArray | None = None
 
     @property
     def n_vertices(self) -> int:
@@ -124,7 +127,8 @@ def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
     ``OPT_VOLUME_REL`` of the input's; otherwise the input is kept and the report says why
     (``optimization.rejected``), with a warning in the log.
 
-    returns : points (n, 3), the report's ``optimization`` section
+    returns : points (n', 3), tets (m', 4) and boundary faces (k', 3) over them (the input's
+    unless the optimizer collapsed pinned short edges), the report's ``optimization`` section
     """
     from meshing.optimize import optimize_mesh
 
@@ -147,7 +151,14 @@ def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
     res = optimize_mesh(
         points, tets, f, sizing, boundary=boundary, faces=faces, progress=on_iter, cancel=cancel
     )
-    after = _fidelity(f, res.points, tets, faces, h)
+    if len(res.kept) < len(points):
+        from meshing.quality import boundary_faces
+
+        new_tets = res.tets
+        new_faces = boundary_faces(new_tets)[0]
+    else:
+        new_tets, new_faces = tets, faces
+    after = _fidelity(f, res.points, new_tets, new_faces, h)
     st = res.stats
     problems = []
     if after["inverted"] > 0:
@@ -177,11 +188,14 @@ def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
         "F_before": st["F_before"],
         "F_after": st["F_after"],
         "vertices": st["vertices"],
+        "collapsed": st["collapsed"],
         "fidelity_before": before,
         "fidelity_after": after,
     }
     emit("optimize", local=1.0, min_dihedral=st["min_dihedral_after"], message="optimized")
-    return (res.points if accepted else points), section
+    if accepted:
+        return res.points, new_tets, new_faces, section
+    return points, tets, faces, section
 
 
 DATA_TYPES = ("contours", "points", "soup")
@@ -297,10 +311,11 @@ def generate(
     points, tets = org.points, org.tets
     isb = boundary_face_mask(tets, len(points))
     faces, _ = oriented_boundary_faces(tets, isb)
+    organized_faces = faces
 
     optimization = None
     if job.options.optimize:
-        points, optimization = _optimize(
+        points, tets, faces, optimization = _optimize(
             f, sizing, points, tets, faces, job.sizing.h, job.options.boundary, emit, cancel
         )
     tags = face_tags(f, points, faces)
@@ -355,4 +370,6 @@ def generate(
         report=rep,
         job=job,
         organized_points=org.points,
+        organized_tets=org.tets,
+        organized_faces=organized_faces,
     )

@@ -1,0 +1,165 @@
+"""Mending the sculpted boundary: notches filled, fins cut, the surface kept a closed manifold."""
+
+import numpy as np
+
+from meshing.compile import compile_domain
+from meshing.delaunay import delaunay, face_keys, signed_volumes6
+from meshing.mend import (
+    CollapseStats,
+    MendStats,
+    _link_condition,
+    collapse_pinned_edges,
+    face_adjacency,
+    mend_boundary,
+)
+from meshing.quality import boundary_faces, surface_check
+from meshing.spec import parse_job
+
+H = 0.25
+
+
+def cube():
+    job = parse_job(
+        {
+            "version": 1,
+            "domain": {"type": "box", "center": [0, 0, 0], "size": [2, 2, 2], "name": "cube"},
+            "sizing": {"h": H},
+        }
+    )
+    return compile_domain(job.domain)
+
+
+def size(x):
+    return np.full(len(x), 1.2 * H)
+
+
+def cube_mesh(extra=None):
+    """A jittered interior lattice of the cube with exact surface points, its Delaunay tets and
+    the tets whose centroid lies in the cube."""
+    ax = np.arange(-1.0, 1.0 + 1e-9, H)
+    g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(3)
+    interior = (np.abs(g) < 1 - 1e-9).all(axis=1)
+    g[interior] += rng.uniform(-0.05, 0.05, (interior.sum(), 3)) * H
+    on = ~interior
+    # jitter the surface points within their faces, keeping edges and corners exact
+    for k in range(3):
+        free = on & (np.abs(np.abs(g[:, k]) - 1) > 1e-9)
+        g[free, k] += rng.uniform(-0.05, 0.05, free.sum()) * H
+    if extra is not None:
+        g = np.vstack([g, extra])
+    t = delaunay(g)
+    f = cube()
+    inside = f(g[t].mean(axis=1)) < 0
+    return g, t, t[inside], f
+
+
+def sorted_rows(t):
+    return {tuple(r) for r in np.sort(t, axis=1).tolist()}
+
+
+def closed_manifold(tets, n):
+    chk = surface_check(boundary_faces(tets)[0], n)
+    return chk["closed"] and chk["manifold"], chk["euler"]
+
+
+def test_face_adjacency_matches_shared_faces():
+    p = np.random.default_rng(0).random((300, 3))
+    t = delaunay(p)
+    nb = face_adjacency(t, len(p))
+    keys = face_keys(t, len(p))
+    for i in range(len(t)):
+        for lf in range(4):
+            others = np.flatnonzero((keys == keys[i, lf]).any(axis=1))
+            others = others[others != i]
+            assert nb[i, lf] == (others[0] if len(others) else -1)
+
+
+def test_a_notch_at_a_convex_edge_is_filled():
+    p, t_all, kept, f = cube_mesh()
+    assert closed_manifold(kept, len(p)) == (True, 2)
+    # the tets of one cube edge's vertex (1, 1, 0): removing them cuts a notch into the edge
+    v = np.argmin(np.linalg.norm(p - [1.0, 1.0, 0.0], axis=1))
+    assert np.allclose(p[v, :2], 1.0)
+    notch = (kept == v).any(axis=1)
+    cut = kept[~notch]
+    ok, euler = closed_manifold(cut, len(p))
+    assert ok and euler == 2
+    stats = MendStats()
+    mended = mend_boundary(p, t_all, cut, f, size, stats=stats)
+    assert stats.added > 0 and stats.removed == 0
+    assert stats.worst_before > 0.08 and stats.worst_after <= 0.08
+    assert sorted_rows(mended) == sorted_rows(kept)
+    assert closed_manifold(mended, len(p)) == (True, 2)
+
+
+def test_a_fin_standing_off_a_face_is_cut():
+    top = np.array([[0.1, 0.05, 1.0 + 0.5 * H]])  # a point above the face z = 1
+    p, t_all, kept, f = cube_mesh(extra=top)
+    fin = np.flatnonzero((t_all == len(p) - 1).any(axis=1))
+    # keep one tet of the extra point that sits on a boundary face of the cube
+    bface = sorted_rows(boundary_faces(kept)[0])
+    on_face = [i for i in fin if any(tuple(sorted(set(t_all[i]) - {j})) in bface for j in t_all[i])]
+    assert on_face
+    with_fin = np.vstack([kept, t_all[on_face[:1]]])
+    assert closed_manifold(with_fin, len(p)) == (True, 2)
+    stats = MendStats()
+    mended = mend_boundary(p, t_all, with_fin, f, size, stats=stats)
+    assert stats.removed == 1
+    assert sorted_rows(mended) == sorted_rows(kept)
+
+
+def test_a_good_boundary_is_left_alone():
+    p, t_all, kept, f = cube_mesh()
+    stats = MendStats()
+    out = mend_boundary(p, t_all, kept, f, size, stats=stats)
+    assert out is kept
+    assert stats.rounds == 0 and stats.worst_before < 1e-9
+
+
+def test_collapse_removes_a_twin_next_to_a_corner():
+    # a vertex on the cube edge y = z = 1, 0.05 h from the corner (1, 1, 1)
+    twin = np.array([[1.0 - 0.05 * H, 1.0, 1.0]])
+    p, t_all, kept, f = cube_mesh(extra=twin)
+    n = len(p)
+    assert closed_manifold(kept, n) == (True, 2)
+    corner = np.argmin(np.linalg.norm(p - 1.0, axis=1))
+    rank = np.zeros(n, dtype=np.int64)
+    bverts = np.unique(boundary_faces(kept)[0])
+    on = np.abs(np.abs(p[bverts]) - 1.0) < 1e-9
+    rank[bverts] = on.sum(axis=1)
+    assert rank[corner] == 3 and rank[n - 1] == 2
+    stats = CollapseStats()
+    q, t, old = collapse_pinned_edges(p, kept, rank, f, size, stats=stats)
+    assert stats.collapsed >= 1
+    assert n - 1 not in old and corner in old
+    assert np.allclose(q, p[old])
+    assert closed_manifold(t, len(q)) == (True, 2)
+    assert (signed_volumes6(q, t) > 0).all()
+    # the volume of the cube is kept: the collapse moved a vertex along the edge only
+    assert abs(signed_volumes6(q, t).sum() / 6 - 8.0) < 1e-9
+
+
+def test_link_condition_implies_the_boundary_topology_is_kept():
+    rng = np.random.default_rng(5)
+    p = rng.random((120, 3))
+    t = delaunay(p)
+    n = len(p)
+    faces = boundary_faces(t)[0]
+    edges = np.unique(np.sort(t[:, [0, 1, 0, 2, 0, 3, 1, 2, 1, 3, 2, 3]].reshape(-1, 2)), axis=0)
+    passed = refused = 0
+    for g, s in edges[:400].tolist():
+        sg = np.flatnonzero((t == g).any(axis=1))
+        ss = np.flatnonzero((t == s).any(axis=1))
+        fg = faces[(faces == g).any(axis=1)]
+        fs = faces[(faces == s).any(axis=1)]
+        ok = _link_condition(g, s, t[sg], t[ss], fg, fs)
+        keep = ~((t == g).any(axis=1) & (t == s).any(axis=1))
+        after = np.where(t[keep] == g, s, t[keep])
+        if ok:
+            passed += 1
+            # a link-preserving collapse keeps a closed 2-manifold boundary of Euler 2
+            assert closed_manifold(after, n) == (True, 2)
+        else:
+            refused += 1
+    assert passed > 50 and refused > 0
