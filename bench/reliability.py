@@ -11,11 +11,13 @@ else on an embedded ``redis-server``:
 
 - the CI profile's tests of ``tests/reliability`` (S2-S7, S12-S14, S16-S18, L1, R9, R10, R13),
   collecting the figure line each prints;
-- at full size: S1 (schemathesis, ``--cases`` cases per operation, valid and
-  schema-violating, plus ``--negative-cases`` schema-violating job descriptions, a random
-  seed), S9 (atheris for ``--fuzz-seconds``), R1/R2 (50 jobs, 5 kills), R6 and R8 (100 queued
-  and 2 running jobs, every one run to its end), L1 (``bench/load.py -n 100 -c 100``, into a
-  file of its own: the load section of RESULTS.md keeps ``bench/load.py``'s own run).
+- at full size: S5's estimate accuracy (every reference shape of
+  ``tests/reliability/shapes.py`` meshed, about 2 minutes), S1 (schemathesis, ``--cases``
+  cases per operation, valid and schema-violating, plus ``--negative-cases``
+  schema-violating job descriptions, a random seed), S9 (atheris for ``--fuzz-seconds``),
+  R1/R2 (50 jobs, 5 kills), R6 and R8 (100 queued and 2 running jobs, every one run to its
+  end), L1 (``bench/load.py -n 100 -c 100``, into a file of its own: the load section of
+  RESULTS.md keeps ``bench/load.py``'s own run).
 
 The figures go to stdout, into ``bench/RESULTS.md`` between ``<!-- reliability:start -->`` and
 ``<!-- reliability:end -->`` (``bench/run.py`` and ``bench/load.py`` keep that section), and
@@ -111,9 +113,10 @@ SCENARIOS = [
     ),
     (
         "S5",
-        "h with an estimate 10x the vertex cap",
-        "422 <= 50 ms, nothing enqueued",
-        "test_inputs.py::test_s5_too_fine_h_is_refused_fast_and_not_enqueued",
+        "h with an estimate 10x the vertex cap; the estimate on 20+ reference shapes",
+        "422 <= 50 ms, nothing enqueued; real / estimated vertices in [0.5, 2]",
+        "test_inputs.py::test_s5_too_fine_h_is_refused_fast_and_not_enqueued, "
+        "test_estimate_accuracy.py",
     ),
     (
         "S6",
@@ -184,7 +187,8 @@ FIGURE = re.compile(r"((?:[SRL]\d+)(?:/[SRL]\d+)?): (.+)$")
 def ci_figures(k: str | None = None) -> tuple[dict[str, str], int]:
     """Run the CI profile's tests (without the ones run at full size here); their figures."""
     cmd = [sys.executable, "-m", "pytest", "tests/reliability", "-q", "-s", "-p", "no:logging"]
-    cmd += ["-p", "no:warnings", "-k", k or "not chaos and not fuzz_api and not fuzz_spec"]
+    full = "not chaos and not fuzz_api and not fuzz_spec and not estimate_accuracy"
+    cmd += ["-p", "no:warnings", "-k", k or full]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     figures: dict[str, str] = {}
     for line in proc.stdout.splitlines():
@@ -263,6 +267,14 @@ def s1(env: Env, cases: int, negative: int) -> str:
     if got["codes"] or got["exit"]:
         raise AssertionError(text + "\n" + got["output"][-3000:])
     return text
+
+
+def s5_estimate() -> str:
+    """S5's second half: every reference shape meshed (``tests/reliability/shapes.py``)."""
+    from tests.reliability.shapes import reference_jobs
+    from tests.reliability.test_estimate_accuracy import check
+
+    return check(reference_jobs())
 
 
 def s9(seconds: int) -> str:
@@ -438,7 +450,10 @@ def main() -> int:
                         figures[sid] = got[sid]
                 if code != 0:
                     failed.append("CI")
+            too_fine = figures.get("S5", "")  # the CI test's figure (this run's or the last)
+            too_fine = too_fine.split("; real / estimated vertex count")[0]
             runs = [
+                ("S5", lambda: "; ".join(f for f in (too_fine, s5_estimate()) if f)),
                 ("S1", lambda: s1(env, args.cases, args.negative_cases)),
                 ("S9", lambda: s9(args.fuzz_seconds)),
                 ("R1", lambda: r1_r2(env)),

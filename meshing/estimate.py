@@ -12,7 +12,17 @@ seed, so the estimate of a job never changes). From the samples:
   i.e. ``N = 2 * integral over Omega of h^-3`` plus the (negative) boundary term of the removed
   layer, about ``-2 * 0.24 * integral over the boundary of h^-2 dA``; both are sampled at once
   as ``2 * integral of h^-3`` over the samples deeper than the layer. The self-organization
-  moves these points but neither adds nor removes any.
+  moves these points, and its surface refinement adds some where the boundary mesh misses the
+  surface by more than ``0.08 h`` (organize.py): on chords of surfaces curved on the scale of
+  ``h``. That is the term ``integral over the boundary of psi(c) h^-2 dA`` with
+  ``c = h (|k1| + |k2|) / 2`` (the mean absolute principal curvature times h) and the ramp
+  ``psi(c) = clip(3.5 (c - 0.2), 0, 1.1)``, fitted on spheres and cylinders meshed at h = 0.2
+  to 0.75 of their radius (a sphere at h = R/2 gains 1.2 vertices per h^2 of its area, one at
+  h = R/5 none). It is sampled on at most 2048 of the band samples, each moved onto ``u = 0``
+  by one Newton step, with the curvatures from central differences of the unit normal (step
+  ``0.05 h``). Without it a sphere of radius 2 h was estimated at 46 vertices and meshed with
+  103; with it, the 24 reference shapes of ``tests/reliability/shapes.py`` meshed at coarse h
+  have 0.81 to 1.03 times the estimated count (S5 of RELIABILITY.md asks for 0.5 to 2).
 
 Limits: an unbounded domain without ``options.bounds`` is refused (``SpecError`` at ``domain``),
 ``h`` below ``1e-4`` of the box diameter is refused (``LimitError``, "h is too fine"), a box
@@ -48,6 +58,14 @@ SEED_LAYER = 2 * 0.1 * 1.2
 """Removed seed layer ``2 eps_hat F_scale`` in units of h (ALGORITHM.md sections 0 and 5)."""
 LATTICE_DENSITY = 2.0
 """Seed points per h^3 of a BCC lattice of spacing h."""
+REFINE_RAMP = (0.2, 3.5, 1.1)
+"""Surface refinement: ``(c0, slope, cap)`` of ``psi(c) = clip(slope (c - c0), 0, cap)``, the
+vertices added per h^2 of boundary where the mean absolute principal curvature times h is
+``c``."""
+CURVATURE_SAMPLES = 2048
+"""Band samples at most at which the curvature is evaluated."""
+CURVATURE_STEP = 0.05
+"""Step of the central differences of the normal, in units of h."""
 
 
 @dataclass(frozen=True)
@@ -85,6 +103,38 @@ def _bounds(f, options) -> tuple[FloatArray, FloatArray, bool]:
         )
         raise SpecError(f"domain: {msg}", errors=[("domain", msg)])
     return lo, hi, given is not None
+
+
+def _refined_per_area(f, x: FloatArray, u: FloatArray, g: FloatArray, sizing) -> FloatArray:
+    """Vertices the surface refinement adds per unit of boundary area near the samples ``x``.
+
+    x : (m, 3) samples near the surface with their values u (m,) and gradients g (m, 3)
+    returns : (m,) ``psi(c) / h^2`` at the samples' foot points
+    """
+    gn2 = np.maximum(np.einsum("ij,ij->i", g, g), 1e-300)
+    foot = x - (u / gn2)[:, None] * g  # one Newton step onto u = 0
+    hs = sizing(foot)
+    step = CURVATURE_STEP * hs
+    m = len(foot)
+    offsets = np.zeros((7, m, 3))
+    for k in range(3):
+        offsets[1 + 2 * k, :, k] = step
+        offsets[2 + 2 * k, :, k] = -step
+    _, gs = f.eval((foot[None] + offsets).reshape(-1, 3))
+    gs = gs.reshape(7, m, 3)
+    nrm = gs / np.maximum(np.linalg.norm(gs, axis=2, keepdims=True), 1e-300)
+    n0 = nrm[0]
+    # jac[:, i, k] = d n_i / d x_k; only the tangential directions count
+    jac = np.stack([(nrm[1 + 2 * k] - nrm[2 + 2 * k]) / (2.0 * step)[:, None] for k in range(3)],
+                   axis=2)  # fmt: skip
+    shape = jac - np.einsum("mik,mk->mi", jac, n0)[:, :, None] * n0[:, None, :]
+    # principal curvatures from the trace (k1 + k2) and the squared norm (k1^2 + k2^2)
+    trace = np.einsum("mii->m", shape)
+    split = np.sqrt(np.maximum(2.0 * np.einsum("mik,mik->m", shape, shape) - trace**2, 0.0))
+    k_mean_abs = 0.25 * (np.abs(trace + split) + np.abs(trace - split))
+    c0, slope, cap = REFINE_RAMP
+    psi = np.clip(slope * (hs * k_mean_abs - c0), 0.0, cap)
+    return np.where(np.isfinite(psi), psi, 0.0) / hs**2
 
 
 def preflight(
@@ -145,8 +195,16 @@ def preflight(
     volume = box_volume * float(np.mean(inside))
     area = box_volume * float(np.mean(np.abs(dist) < band)) / (2.0 * band)
     seeded = (dist < -SEED_LAYER * h) & in_box
-    vertices = int(round(LATTICE_DENSITY * box_volume * float(np.mean(seeded / h**3))))
-    if vertices == 0:
+    seeds = LATTICE_DENSITY * box_volume * float(np.mean(seeded / h**3))
+    near = np.flatnonzero(np.abs(dist) < band)
+    refined = 0.0
+    if len(near):
+        sub = near[:: -(-len(near) // CURVATURE_SAMPLES)]  # every k-th: at most 2048
+        per_area = _refined_per_area(f, x[sub], u[sub], g[sub], sizing)
+        refined = box_volume / (2.0 * band) * float(np.sum(per_area)) * len(near) / len(sub)
+        refined /= len(x)
+    vertices = int(round(seeds + refined))
+    if seeds < 0.5:
         log.warning("no seed point survives: the domain is thinner than about %.2f h", SEED_LAYER)
 
     est = Estimate(

@@ -7,6 +7,7 @@ import asyncio
 import copy
 import json
 import math
+import re
 import time
 
 import pytest
@@ -315,9 +316,11 @@ def test_s5_too_fine_h_is_refused_fast_and_not_enqueued(api):
     """S5: an h whose estimate is ten times the vertex cap: 422 limit_exceeded within 50 ms
     (best of five; every one within 1 s), nothing enqueued."""
     with api.client() as c:
-        est = c.post("/v1/jobs:validate", json=SAMPLE).json()["estimate"]
-        # the vertex count grows as h^-3: scale h so the estimate is 10x the cap
-        h = SAMPLE["sizing"]["h"] * (est["vertices"] / (10 * api.settings.max_vertices)) ** (1 / 3)
+        # the vertex count grows as h^-3 once h is small against the ball's radius (the
+        # estimate's surface refinement term is 0 from h = R / 5 on): scale h from 0.1 so the
+        # estimate is 10x the cap
+        est = c.post("/v1/jobs:validate", json=put(SAMPLE, ("sizing", "h"), 0.1)).json()
+        h = 0.1 * (est["estimate"]["vertices"] / (10 * api.settings.max_vertices)) ** (1 / 3)
         times = []
         for i in range(5):
             doc = put(SAMPLE, ("sizing", "h"), h * (1 + i * 1e-6))  # not the cached estimate
@@ -326,6 +329,9 @@ def test_s5_too_fine_h_is_refused_fast_and_not_enqueued(api):
             times.append(time.perf_counter() - t0)
             assert r.status_code == 422 and r.json()["code"] == "limit_exceeded", r.text
             assert r.json()["errors"][0]["path"] == "sizing.h"
+            about = re.search(r"about ([\d,]+) vertices", r.json()["errors"][0]["message"])
+            ratio = int(about.group(1).replace(",", "")) / api.settings.max_vertices
+            assert 9 < ratio < 11, r.text
         assert api.queue.queue_length() == 0 and stored_jobs(api) == 0
     assert min(times) < 0.05 and max(times) < 1.0, times
     print(
