@@ -14,11 +14,13 @@ validation errors into one :class:`~meshing.errors.SpecError` whose ``errors`` a
 from __future__ import annotations
 
 import functools
+import gc
 import json
 import math
 import operator
 import types
 import typing
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -708,11 +710,107 @@ def _spec_error(exc: ValidationError) -> SpecError:
 # --- entry points --------------------------------------------------------------------------------
 
 
+def _long_arrays(raw: bytes, limit: int) -> list[tuple[int, int, int]]:
+    """``(start, end, items)`` of the outermost arrays of the JSON text ``raw`` with more than
+    ``limit`` items (``raw[start:end]`` from ``[`` to its ``]``), found on the bytes with
+    numpy in tens of milliseconds for megabytes; ``[]`` for text that is not balanced.
+
+    Brackets and commas inside strings are skipped (a quote after an odd run of backslashes is
+    escaped). A comma belongs to the latest opening bracket before it at its nesting depth.
+    """
+    import numpy as np  # only for bodies of megabytes: this module does not need it otherwise
+
+    a = np.frombuffer(raw, dtype=np.uint8)
+    structural = np.zeros(256, dtype=bool)
+    structural[list(b"[]{},")] = True
+    pos = np.flatnonzero(structural[a])
+    quotes = np.flatnonzero(a == 0x22)
+    if len(quotes) and (a == 0x5C).any():
+        # the backslashes right before each quote: an odd run escapes it
+        idx = np.arange(len(a))
+        last_other = np.maximum.accumulate(np.where(a != 0x5C, idx, -1))
+        before = quotes - 1
+        run = np.where(before >= 0, before - last_other[np.maximum(before, 0)], 0)
+        quotes = quotes[run % 2 == 0]
+    if len(quotes):
+        pos = pos[np.searchsorted(quotes, pos) % 2 == 0]  # outside strings
+    c = a[pos]
+    opening = (c == 0x5B) | (c == 0x7B)
+    closing = (c == 0x5D) | (c == 0x7D)
+    depth = np.cumsum(opening.astype(np.int64) - closing)  # depth after each character
+    if len(depth) == 0 or depth.min() < 0 or depth[-1] != 0:
+        return []
+    comma = c == 0x2C
+    per_depth = np.bincount(depth[comma], minlength=1)
+    found = []
+    for d in np.flatnonzero(per_depth >= limit):
+        starts = pos[opening & (depth == d)]
+        owner = np.searchsorted(starts, pos[comma & (depth == d)]) - 1
+        counts = np.bincount(owner, minlength=len(starts))
+        ends = pos[closing & (depth == d - 1)]
+        for k in np.flatnonzero(counts >= limit):
+            if a[starts[k]] == 0x5B:
+                end = int(ends[np.searchsorted(ends, starts[k])]) + 1
+                found.append((int(starts[k]), end, int(counts[k]) + 1))
+    found.sort()
+    outer: list[tuple[int, int, int]] = []
+    for span in found:
+        if not outer or span[0] >= outer[-1][1]:
+            outer.append(span)
+    return outer
+
+
+def _refuse_long_arrays(raw: bytes) -> None:
+    """Raise SpecError at the JSON path of every array of ``raw`` with more than
+    MAX_DATA_ITEMS items (no array of a job may have as many) without parsing those arrays: each
+    is replaced by a marker string, the rest is parsed and searched for the markers. A
+    600,000-vertex soup (4.6 MiB) is refused in about 50 ms instead of 0.5-1 s of parsing."""
+    spans = _long_arrays(raw, MAX_DATA_ITEMS)
+    if not spans:
+        return
+    tag = f"\x00meshgen-long-array-{uuid.uuid4().hex}-"
+    pieces, at = [], 0
+    for i, (start, end, _) in enumerate(spans):
+        pieces += [raw[at:start], json.dumps(f"{tag}{i}").encode()]
+        at = end
+    pieces.append(raw[at:])
+    rest = _parse_json(b"".join(pieces))
+    errors: list[tuple[str, str]] = []
+    stack: list[tuple[Any, str]] = [(rest, "")]
+    while stack:
+        value, path = stack.pop()
+        if isinstance(value, dict):
+            stack += [(v, f"{path}.{k}" if path else str(k)) for k, v in value.items()]
+        elif isinstance(value, list):
+            stack += [(v, f"{path}[{i}]") for i, v in enumerate(value)]
+        elif isinstance(value, str) and value.startswith(tag):
+            items = spans[int(value.removeprefix(tag))][2]
+            errors.append((path or "$", f"must have at most {MAX_DATA_ITEMS} items (got {items})"))
+    if errors:
+        errors.sort()
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise SpecError(f"{errors[0][0]}: {errors[0][1]}{more}", errors=errors)
+
+
 def _load_json(text: str | bytes | bytearray) -> Any:
     if isinstance(text, str):
         text = text.removeprefix("\ufeff")
+        if len(text) > 2 * MAX_DATA_ITEMS:
+            text = text.encode("utf-8", "surrogatepass")
     else:
         text = bytes(text).removeprefix(b"\xef\xbb\xbf")
+    # an array that long needs 2 bytes and a comma an item: most documents skip the scan
+    if isinstance(text, bytes) and len(text) > 2 * MAX_DATA_ITEMS:
+        if text.count(b",") >= MAX_DATA_ITEMS:
+            _refuse_long_arrays(text)
+    return _parse_json(text)
+
+
+def _parse_json(text: str | bytes) -> Any:
+    # without the cyclic GC, which the millions of containers of a large body trigger many
+    # times over (a 4.6 MiB body: 0.9 s with it, 0.4 s without)
+    was_enabled = gc.isenabled()
+    gc.disable()
     try:
         return pydantic_core.from_json(text, allow_inf_nan=True)
     except ValueError as exc:
@@ -724,6 +822,9 @@ def _load_json(text: str | bytes | bytearray) -> Any:
         else:
             detail = f"invalid JSON: {detail}"
         raise SpecError(detail, errors=[("$", detail)], code=code) from exc
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def parse_job(data: MeshJob | dict[str, Any] | str | bytes | Path) -> MeshJob:

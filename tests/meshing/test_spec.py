@@ -527,3 +527,62 @@ def test_unhashable_or_odd_type_tags_are_invalid_not_crashes(bad_type):
     with pytest.raises(SpecError) as err:
         parse_job(job({"type": bad_type, "points": []}))
     assert err.value.errors[0][0].startswith("domain")
+
+
+def _raw(doc) -> bytes:
+    return json.dumps(doc, separators=(",", ":")).encode()
+
+
+def test_over_long_arrays_in_text_are_refused_before_parsing_them():
+    """A document of megabytes: arrays of more than MAX_DATA_ITEMS items are found on the bytes
+    and refused at their JSON path without being parsed (their items are never looked at);
+    brackets and commas inside strings, escaped quotes among them, do not count."""
+    from meshing.spec import MAX_DATA_ITEMS
+
+    tricky = 'a"[[,,]' + "\\\\" + '"\\\\\\"{'  # quotes, an escaped one, brackets, backslashes
+    soup = {
+        "type": "soup",
+        "name": "s",
+        "vertices": [[0, 0, 0]] * (MAX_DATA_ITEMS + 1),
+        "faces": [[0, 1, 2]],
+    }
+    cloud = {"type": "points", "points": [[1, 2, 3]] * (MAX_DATA_ITEMS + 7), "normals": [[0, 0, 1]]}
+    ball = {"type": "sphere", "center": [0, 0, 0], "radius": 1, "name": tricky}
+    doc = job({"type": "union", "name": tricky, "children": [ball, soup, cloud]})
+    # not even JSON inside a long array: its items are never parsed
+    raw = _raw(doc).replace(b'"vertices":[[0,0,0]', b'"vertices":[[0,0,x]', 1)
+    with pytest.raises(SpecError) as err:
+        parse_job(raw)
+    assert err.value.code == "invalid_spec"
+    assert err.value.errors == [
+        ("domain.children[1].vertices", f"must have at most {MAX_DATA_ITEMS} items (got "
+         f"{MAX_DATA_ITEMS + 1})"),
+        ("domain.children[2].points", f"must have at most {MAX_DATA_ITEMS} items (got "
+         f"{MAX_DATA_ITEMS + 7})"),
+    ]  # fmt: skip
+
+
+def test_long_array_scan_edge_cases():
+    from meshing.spec import MAX_DATA_ITEMS, _long_arrays
+
+    at_limit = _raw(job({"type": "soup", "vertices": [[0, 0, 0]] * MAX_DATA_ITEMS,
+                         "faces": [[0, 1, 2]] * MAX_DATA_ITEMS}))  # fmt: skip
+    assert _long_arrays(at_limit, MAX_DATA_ITEMS) == []
+    # one array nested in another: only the outer one is reported
+    nested = _raw({"a": [[0] * (MAX_DATA_ITEMS + 1)] + [1] * MAX_DATA_ITEMS})
+    (span,) = _long_arrays(nested, MAX_DATA_ITEMS)
+    assert span[0] == nested.index(b"[") and span[1] == len(nested) - 1
+    assert span[2] == MAX_DATA_ITEMS + 1
+    # a long array inside a string is no array; unbalanced text is left to the parser
+    in_string = _raw({"a": "[" + "0," * (MAX_DATA_ITEMS + 1) + "]"})
+    assert _long_arrays(in_string, MAX_DATA_ITEMS) == []
+    assert _long_arrays(in_string[:-1], MAX_DATA_ITEMS) == []
+    with pytest.raises(SpecError) as err:
+        parse_job(_raw(job(SPHERE))[:-1] + b" " * (2 * MAX_DATA_ITEMS))
+    assert err.value.code == "invalid_json"
+    # the same refusal for JSON text given as str
+    over = job({"type": "points", "points": [[0, 0, 0]] * (MAX_DATA_ITEMS + 1),
+                "normals": [[0, 0, 1]]})  # fmt: skip
+    with pytest.raises(SpecError) as err:
+        parse_job(json.dumps(over))
+    assert err.value.errors[0][0] == "domain.points"

@@ -439,19 +439,21 @@ def test_s7_huge_arrays(api):
     assert t_length < 0.2 and t_chunked < 0.2 and t_huge < 0.2, (t_length, t_chunked, t_huge)
     over = (soup + ",".join(["[0,0,0]"] * 600_000) + "]}}").encode()
     assert len(over) < api.settings.max_body_bytes
+    times = []
     with api.client() as c:
-        t0 = time.perf_counter()
-        r = c.post("/v1/jobs", content=over, headers={"Content-Type": "application/json"})
-        t_over = time.perf_counter() - t0
-    assert r.status_code == 422 and r.json()["code"] == "invalid_spec", r.text[:300]
-    assert r.json()["errors"][0]["path"].startswith("domain.vertices"), r.json()
-    # RELIABILITY.md asks for 1 s: JSON parse and validation alone take 0.7 s at load 4 on the
-    # 2-core box (and the server shares this process), so this only guards against a hang and
-    # prints the figure
-    assert len(r.content) < 4096 and t_over < 5.0
+        for _ in range(3):
+            t0 = time.perf_counter()
+            r = c.post("/v1/jobs", content=over, headers={"Content-Type": "application/json"})
+            times.append(time.perf_counter() - t0)
+            assert r.status_code == 422 and r.json()["code"] == "invalid_spec", r.text[:300]
+            message = "must have at most 500000 items (got 600000)"
+            assert r.json()["errors"] == [{"path": "domain.vertices", "message": message}]
+            assert len(r.content) < 4096
+    # the over-long array is found on the raw bytes and never parsed (meshing.spec._long_arrays)
+    assert max(times) <= 1.0, times
     print(
         f"S7: 13 MiB soup -> 413 in {t_length * 1000:.0f} ms (Content-Length), "
         f"{t_chunked * 1000:.0f} ms (chunked); 130 MiB announced -> 413 in "
-        f"{t_huge * 1000:.0f} ms; 600000 vertices in {len(over) >> 20} MiB -> 422 in "
-        f"{t_over * 1000:.0f} ms"
+        f"{t_huge * 1000:.0f} ms; 600000 vertices in {len(over) / 2**20:.1f} MiB -> 422 in "
+        f"{min(times) * 1000:.0f} ms (best of 3, worst {max(times) * 1000:.0f} ms)"
     )
