@@ -10,6 +10,7 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from meshing._typing import FloatArray, IntArray
+from meshing.kernels import edge_list as _edge_list
 from meshing.kernels import face_neighbors, sub_neighbors
 from meshing.kernels import signed_volumes6 as _signed_volumes6
 from meshing.kernels import unique_edges as _unique_edges
@@ -67,13 +68,17 @@ def delaunay(points: FloatArray, min_volume: float = 0.0, neighbors: bool = Fals
     return tets[keep], sub_neighbors(nbr, keep)
 
 
-def unique_edges(tets: IntArray, n_points: int) -> tuple[IntArray, IntArray]:
+def unique_edges(tets: IntArray, n_points: int, inverse: bool = True):
     """Unique edges of ``tets`` and, for every tet edge, its index in that list.
 
+    inverse : False skips the inverse (returned as None), which is faster
     returns : edges (e, 2) int64 with ``edges[:, 0] < edges[:, 1]``, in lexicographic order;
               inverse (m, 6) int64 into ``edges`` following EDGE_TABLE
     """
-    return _unique_edges(np.ascontiguousarray(tets, dtype=np.int64), int(n_points))
+    tets = np.ascontiguousarray(tets, dtype=np.int64)
+    if not inverse:
+        return _edge_list(tets, int(n_points)), None
+    return _unique_edges(tets, int(n_points))
 
 
 def face_keys(tets: IntArray, n_points: int) -> IntArray:

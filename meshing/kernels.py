@@ -10,7 +10,8 @@ holds every kernel to its numpy reference.
   :func:`boundary_flags` (a face is on the boundary of the alive tets iff its neighbour is
   missing or dead; :func:`remove_tets` keeps it up to date as tets go), :func:`face_ids`
   (one id per distinct face), :func:`unique_edges`
-  (sorted unique edges and each tet edge's index, without sorting all ``6 m`` keys),
+  (sorted unique edges and each tet edge's index, without sorting all ``6 m`` keys;
+  :func:`edge_list` the edges alone),
   :func:`manifold_defects` (does the boundary have an edge of more than two faces, or a
   vertex whose faces form more than one fan);
 - forces: the repulsive sums F_e, F_ee, F_vf, scattered in the order of the concatenated
@@ -235,6 +236,56 @@ def unique_edges(tets: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarra
             inverse[bucket_at[s]] = pos[bucket_hi[s]]
         ne += k
     return edges[:ne].copy(), inverse.reshape(m, 6)
+
+
+@nb.njit(**_JIT)
+def edge_list(tets: np.ndarray, n_points: int) -> np.ndarray:
+    """The edges of :func:`unique_edges` without the inverse, faster: each vertex's larger
+    neighbours collected from its tets (a vertex-to-tet index) and sorted.
+
+    returns : (e, 2) int64, in lexicographic order
+    """
+    m = tets.shape[0]
+    start = np.zeros(n_points + 1, dtype=np.int64)
+    for t in range(m):
+        for k in range(4):
+            start[tets[t, k] + 1] += 1
+    for v in range(n_points):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    vt = np.empty(4 * m, dtype=np.int64)
+    for t in range(m):
+        for k in range(4):
+            v = tets[t, k]
+            vt[fill[v]] = t
+            fill[v] += 1
+    seen = np.full(n_points, -1, dtype=np.int64)
+    ends = np.empty(64, dtype=np.int64)
+    edges = np.empty((6 * m, 2), dtype=np.int64)
+    ne = 0
+    for a in range(n_points):
+        k = 0
+        for s in range(start[a], start[a + 1]):
+            t = vt[s]
+            for q in range(4):
+                b = tets[t, q]
+                if b > a and seen[b] != a:
+                    seen[b] = a
+                    if k == ends.shape[0]:
+                        grown = np.empty(2 * k, dtype=np.int64)
+                        grown[:k] = ends
+                        ends = grown
+                    i = k
+                    while i > 0 and ends[i - 1] > b:
+                        ends[i] = ends[i - 1]
+                        i -= 1
+                    ends[i] = b
+                    k += 1
+        for j in range(k):
+            edges[ne + j, 0] = a
+            edges[ne + j, 1] = ends[j]
+        ne += k
+    return edges[:ne].copy()
 
 
 @nb.njit(**_JIT)

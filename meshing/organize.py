@@ -312,7 +312,7 @@ def organize(
                     code="domain_too_thin",
                 )
             faces, _ = oriented_boundary_faces(T, T_nbr < 0)
-            edges, _ = unique_edges(T, len(P))
+            edges, _ = unique_edges(T, len(P), inverse=False)
             if check_now:
                 t0 = time.perf_counter()
                 crit = _criteria(

@@ -119,6 +119,9 @@ def test_unique_edges(p):
     edges, inverse = kernels.unique_edges(t, n)
     assert np.array_equal(edges, np.stack([ukey // n, ukey % n], axis=1))
     assert np.array_equal(inverse, inv.reshape(-1, 6))
+    assert np.array_equal(kernels.edge_list(t, n), edges)
+    sub = t[np.random.default_rng(2).random(len(t)) < 0.5]  # vertices without edges too
+    assert np.array_equal(kernels.edge_list(sub, n), kernels.unique_edges(sub, n)[0])
 
 
 def test_manifold_defects():
