@@ -104,7 +104,28 @@ def tet_neighbors(tets: IntArray) -> IntArray:
 
     returns : (m, 4) int64, face f opposite local vertex f
     """
-    return face_neighbors(np.ascontiguousarray(tets, dtype=np.int64))
+    tets = np.ascontiguousarray(tets, dtype=np.int64)
+    if len(tets) and int(tets.max()) >= _KEY_LIMIT:
+        return _neighbors_by_sorting(tets)
+    return face_neighbors(tets)
+
+
+_KEY_LIMIT = 2_000_000
+"""The hash kernel keys a face by ``(a n + b) n + c``, exact in int64 below this many vertices."""
+
+
+def _neighbors_by_sorting(tets: IntArray) -> IntArray:
+    """:func:`tet_neighbors` for any vertex count: the sorted face triples, lexicographically
+    sorted, pair up the two tets of each interior face."""
+    tri = np.sort(tets[:, FACE_TABLE], axis=2).reshape(-1, 3)
+    order = np.lexsort((tri[:, 2], tri[:, 1], tri[:, 0]))
+    st = tri[order]
+    pair = np.flatnonzero((st[1:] == st[:-1]).all(axis=1))
+    nbr = np.full(len(tri), -1, dtype=np.int64)
+    a, b = order[pair], order[pair + 1]
+    nbr[a] = b // 4
+    nbr[b] = a // 4
+    return nbr.reshape(-1, 4)
 
 
 def oriented_boundary_faces(tets: IntArray, isb: IntArray) -> tuple[IntArray, IntArray]:

@@ -13,6 +13,7 @@ from meshing.delaunay import (
     delaunay,
     face_keys,
     oriented_boundary_faces,
+    tet_neighbors,
 )
 from meshing.sculpt import FACE_PAIRS
 
@@ -57,6 +58,8 @@ def test_face_neighbors_and_qhull_neighbors_match_face_keys(p):
     t2, nbr = delaunay(p, min_volume=1e-12, neighbors=True)
     assert np.array_equal(t2, t)
     assert np.array_equal(nbr, ref)
+    # beyond the hash key's range: vertex ids of 10^7
+    assert np.array_equal(tet_neighbors(t * 10_000_019 % 10**7 + 10**7), ref)
 
 
 @pytest.mark.parametrize("p", CLOUDS)
