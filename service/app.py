@@ -51,7 +51,7 @@ from worker.jobs import IdempotencyConflict, IdempotencyPending, JobQueue, Refus
 from worker.records import STATES, JobRecord
 from worker.settings import Settings
 from worker.store import StoreError, check_name
-from worker.uploads import upload_key, upload_resolver
+from worker.uploads import register_upload, upload_resolver
 
 __all__ = ["create_app"]
 
@@ -641,7 +641,9 @@ def create_app(
     async def create_upload(request: Request, tenant: Tenant):
         """Store a geometry file (multipart field ``file``) for a job's ``file`` node, which names
         it by the returned ``id`` (``{"type": "file", "upload": id}``); only this tenant's jobs
-        can read it."""
+        can read it. An upload takes one token of the tenant's rate limit (shared with job
+        submissions) and counts against its stored-bytes quota until it expires after the
+        retention period (429 ``rate_limited`` or ``quota`` with Retry-After)."""
         form = await request.form(max_files=1, max_fields=4)
         item = form.get("file")
         if item is None or isinstance(item, str):
@@ -661,26 +663,44 @@ def create_app(
                 errors=[("file", f"unsupported type {ext!r}")],
             )
         data = await item.read()
+        try:  # one token of the tenant's rate limit; the bytes count against its quota at once
+            await run_in_threadpool(queue.limits.admit_upload, tenant, len(data))
+        except Refused as exc:
+            raise Problem(
+                429, exc.code, exc.message, headers={"Retry-After": str(exc.retry_after)}
+            ) from None
         upload_id = "up_" + secrets.token_hex(12)
-        art = await run_in_threadpool(
-            queue.store.put_bytes,
-            tenant,
-            upload_id,
-            "data",
-            f"upload.{ext}",
-            data,
-            "application/octet-stream",
-        )
-        doc = {
-            "id": upload_id,
-            "filename": name[:200],
-            "format": ext,
-            "size": art.size,
-            "sha256": art.sha256,
-            "created_at": _iso(time.time()),
-        }
-        key = upload_key(settings.key_prefix, tenant, upload_id)
-        queue.redis.set(key, json.dumps({**doc, "key": art.key}), ex=int(settings.retention_s))
+        try:
+            art = await run_in_threadpool(
+                queue.store.put_bytes,
+                tenant,
+                upload_id,
+                "data",
+                f"upload.{ext}",
+                data,
+                "application/octet-stream",
+            )
+            doc = {
+                "id": upload_id,
+                "filename": name[:200],
+                "format": ext,
+                "size": art.size,
+                "sha256": art.sha256,
+                "created_at": _iso(time.time()),
+            }
+            await run_in_threadpool(
+                register_upload,
+                queue.redis,
+                settings.key_prefix,
+                tenant,
+                upload_id,
+                {**doc, "key": art.key},
+                settings.retention_s,
+            )
+        except BaseException:  # not stored: its bytes do not count
+            queue.store.delete_job(tenant, upload_id)
+            await run_in_threadpool(queue.limits.release_bytes, tenant, len(data))
+            raise
         return JSONResponse(doc, status_code=201, headers={"Location": f"/v1/uploads/{upload_id}"})
 
     # --- operations --------------------------------------------------------------------------

@@ -15,7 +15,8 @@ The reaper (:meth:`JobQueue.reap`, run every ``reaper_interval_s`` by the API an
   a job RQ lost is enqueued again, a record whose attempt went silent far beyond the job timeout
   is failed, and a job RQ keeps deferred behind a dependency that failed or vanished is failed
   with ``dependency_failed``;
-- records past retention are deleted with their files.
+- records past retention are deleted with their files, and so are uploads past retention
+  (:func:`worker.uploads.expire_uploads`, which also frees their stored bytes).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from worker.limits import Limits, Refused
 from worker.records import JobRecord, Records, new_job_id
 from worker.settings import Settings
 from worker.store import DirectoryStore, ResultStore
+from worker.uploads import expire_uploads
 
 __all__ = ["TASK", "IdempotencyConflict", "IdempotencyPending", "JobQueue", "Refused"]
 
@@ -222,7 +224,7 @@ class JobQueue:
 
     def _reap(self) -> dict[str, int]:
         s = self.settings
-        did = {"requeued": 0, "failed": 0, "expired": 0}
+        did = {"requeued": 0, "failed": 0, "expired": 0, "expired_uploads": 0}
         StartedJobRegistry(queue=self.queue, serializer=JSONSerializer).cleanup()
         now = time.time()
         silent_limit = s.job_timeout + s.timeout_grace + s.heartbeat_grace_s + 60
@@ -278,6 +280,7 @@ class JobQueue:
         for tenant, job_id in self.records.expire_due(now):
             self.store.delete_job(tenant, job_id)
             did["expired"] += 1
+        did["expired_uploads"] = len(expire_uploads(self.redis, self.store, s.key_prefix, now))
         if any(did.values()):
             log.info("reaper: %s", did)
         return did

@@ -1,18 +1,25 @@
 """Per-tenant admission limits: a submission rate limit and quotas, checked in one Lua script.
 
 Every job a tenant creates passes :meth:`Limits.admit` first (in :meth:`JobQueue.submit`, after
-the ``Idempotency-Key`` check, so a replayed request costs nothing). The script, atomically:
+the ``Idempotency-Key`` check, so a replayed request costs nothing), and every upload passes
+:meth:`Limits.admit_upload` (``POST /v1/uploads``, once its size is known). The script,
+atomically:
 
 - drops ended or deleted jobs from the tenant's set of active jobs and counts the rest (queued
   and running); a new job is refused while ``max_active_jobs`` are active (``quota``);
-- refuses a tenant whose committed results take ``max_stored_mb`` or more (``quota``; deleting
-  jobs, or their expiry after the retention period, frees it);
+- refuses a tenant whose committed results and uploads take ``max_stored_mb`` or more, and an
+  upload that would take them beyond it (``quota``; deleting jobs, or the expiry of jobs and
+  uploads after the retention period, frees it);
 - takes one token from the tenant's bucket (``rate_burst`` tokens, refilled at
   ``rate_limit_per_min``); an empty bucket refuses (``rate_limited``) with the time until the
   next token;
 - on success reserves the new job's id in the active set, so concurrent submissions cannot
   overshoot the quota (a reservation whose record never appears lapses after
-  :data:`RESERVATION_S`).
+  :data:`RESERVATION_S`); an upload's bytes are added to the tenant's stored bytes at once, so
+  concurrent uploads cannot overshoot the stored-bytes quota either (they are taken off again
+  when the upload expires, :func:`worker.uploads.expire_uploads`, or could not be stored).
+
+Jobs and uploads share the tenant's token bucket; the active-job quota counts only jobs.
 
 A refusal is an :class:`Refused` with the code, a message and ``retry_after`` seconds: the API
 answers ``429`` with ``Retry-After``. Limits of 0 are off. Keys, under ``<prefix>:``:
@@ -48,13 +55,15 @@ class Refused(Exception):
         self.retry_after = retry_after
 
 
-# KEYS: active zset, bucket hash, usage hash. ARGV: now, rate per s, burst, max active, max
-# bytes, job id, job key prefix ('<prefix>:job:'), tenant, reservation s.
+# KEYS: active zset, bucket hash, usage hash. ARGV: now, rate per s, burst, max active (0 for
+# an upload), max bytes, job id, job key prefix ('<prefix>:job:'), tenant, reservation s, bytes
+# the request adds (an upload's size; 0 for a job).
 # Returns {1, active after} or {0, reason, active, stored, wait s}.
 _ADMIT = """
 local now = tonumber(ARGV[1])
 local rate, burst = tonumber(ARGV[2]), tonumber(ARGV[3])
 local max_active, max_bytes = tonumber(ARGV[4]), tonumber(ARGV[5])
+local add = tonumber(ARGV[10])
 local active = 0
 if max_active > 0 then
   local members = redis.call('ZRANGE', KEYS[1], 0, -1, 'WITHSCORES')
@@ -70,7 +79,9 @@ if max_active > 0 then
 end
 local stored = tonumber(redis.call('HGET', KEYS[3], ARGV[8]) or '0')
 if max_active > 0 and active >= max_active then return {0, 'active', active, stored, 0} end
-if max_bytes > 0 and stored >= max_bytes then return {0, 'stored', active, stored, 0} end
+if max_bytes > 0 and (stored >= max_bytes or stored + add > max_bytes) then
+  return {0, 'stored', active, stored, 0}
+end
 if rate > 0 then
   local tokens = tonumber(redis.call('HGET', KEYS[2], 'tokens') or ARGV[3])
   local ts = tonumber(redis.call('HGET', KEYS[2], 'ts') or ARGV[1])
@@ -82,6 +93,7 @@ if rate > 0 then
   redis.call('EXPIRE', KEYS[2], math.ceil(burst / rate) + 60)
 end
 if max_active > 0 then redis.call('ZADD', KEYS[1], now, ARGV[6]) end
+if add > 0 then redis.call('HINCRBY', KEYS[3], ARGV[8], add) end
 return {1, active + 1}
 """
 
@@ -111,6 +123,19 @@ class Limits:
     def admit(self, tenant: str, job_id: str) -> int:
         """Admit one new job of ``tenant`` (reserving ``job_id``) or raise :class:`Refused`.
         Returns the tenant's active jobs including this one."""
+        return self._run(tenant, job_id, self.settings.max_active_jobs, 0)
+
+    def admit_upload(self, tenant: str, size: int) -> None:
+        """Admit an upload of ``size`` bytes (one token; its bytes count as stored from now on:
+        :meth:`release_bytes` if it is not stored after all) or raise :class:`Refused`."""
+        self._run(tenant, "", 0, int(size))
+
+    def release_bytes(self, tenant: str, size: int) -> None:
+        """Take ``size`` bytes off the tenant's stored bytes (an upload removed or not stored)."""
+        if size > 0:
+            self.redis.hincrby(self.usage_key, tenant, -int(size))
+
+    def _run(self, tenant: str, job_id: str, max_active: int, add: int) -> int:
         s = self.settings
         answer = self._admit(
             keys=[self.active_key(tenant), self.bucket_key(tenant), self.usage_key],
@@ -118,12 +143,13 @@ class Limits:
                 repr(self.clock()),
                 repr(s.rate_limit_per_min / 60.0),
                 str(s.rate_burst),
-                str(s.max_active_jobs),
+                str(max_active),
                 str(s.max_stored_mb * 2**20),
                 job_id,
                 f"{self.prefix}:job:",
                 tenant,
                 repr(RESERVATION_S),
+                str(add),
             ],
         )
         if int(answer[0]) == 1:
@@ -133,7 +159,7 @@ class Limits:
             wait = float(answer[4].decode() if isinstance(answer[4], bytes) else answer[4])
             raise Refused(
                 "rate_limited",
-                f"more than {s.rate_limit_per_min:g} job submissions per minute "
+                f"more than {s.rate_limit_per_min:g} job submissions and uploads per minute "
                 f"(bursts of {s.rate_burst}); retry later",
                 max(1, math.ceil(wait)),
             )
@@ -144,12 +170,19 @@ class Limits:
                 "wait until some end",
                 QUOTA_RETRY_S,
             )
-        raise Refused(
-            "quota",
-            f"this tenant's results take {int(answer[3]) / 2**20:.0f} MiB, the quota is "
-            f"{s.max_stored_mb} MiB; delete jobs or wait until they expire",
-            QUOTA_RETRY_S,
-        )
+        stored = int(answer[3]) / 2**20
+        if add > 0:
+            message = (
+                f"this upload of {add / 2**20:.1f} MiB would take this tenant's results and "
+                f"uploads ({stored:.1f} MiB) beyond the quota of {s.max_stored_mb} MiB; delete "
+                "jobs or wait until they or uploads expire"
+            )
+        else:
+            message = (
+                f"this tenant's results and uploads take {stored:.0f} MiB, the quota is "
+                f"{s.max_stored_mb} MiB; delete jobs or wait until they or uploads expire"
+            )
+        raise Refused("quota", message, QUOTA_RETRY_S)
 
     def release(self, tenant: str, job_id: str) -> None:
         """Drop a reservation whose job was not created after all."""

@@ -15,7 +15,8 @@ Keys, all under ``<prefix>:``: ``job:<id>`` (hash), ``tenant:<tenant>:jobs`` (so
 creation time, for listing), ``active`` (set of ids not yet ended, for the reaper),
 ``expires`` (sorted set of ended ids by deletion time), ``idem:<tenant>:<key hash>``
 (idempotency), ``metrics`` (hash of counters), ``usage`` (hash: bytes of committed results by
-tenant, kept by :meth:`Records.finish` and :meth:`Records.delete`; the quota of
+tenant, kept by :meth:`Records.finish` and :meth:`Records.delete`, plus the tenant's uploads,
+kept by :mod:`worker.limits` and :func:`worker.uploads.expire_uploads`; the quota of
 :mod:`worker.limits` reads it).
 """
 

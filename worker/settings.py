@@ -55,14 +55,14 @@ class Settings(BaseSettings):
 
     # per-tenant admission (worker/limits.py; 0 = off)
     rate_limit_per_min: float = Field(
-        default=60.0, ge=0, description="job submissions per minute per tenant (refill rate)"
+        default=60.0, ge=0, description="job submissions and uploads per minute per tenant"
     )
     rate_burst: int = Field(default=30, ge=1, description="submissions a tenant may make at once")
     max_active_jobs: int = Field(
         default=100, ge=0, description="queued plus running jobs per tenant"
     )
     max_stored_mb: int = Field(
-        default=10240, ge=0, description="committed result files per tenant, MiB"
+        default=10240, ge=0, description="committed result files and uploads per tenant, MiB"
     )
 
     # lifetimes

@@ -165,3 +165,92 @@ def test_stored_bytes_match_committed_files(settings, redis_client):
         assert q.limits.stored_bytes("acme") == sum(a["size"] for a in rec.artifacts) == on_disk
     finally:
         tasks.configure(None)
+
+
+def _upload(c, size: int, name: str = "cloud.xyz"):
+    data = (b"0 0 0 0 0 1\n" * (size // 12 + 1))[:size]
+    return c.post("/v1/uploads", files={"file": (name, data, "text/plain")})
+
+
+def _upload_files(api, tenant: str) -> int:
+    root = api.settings.results_dir / tenant
+    return sum(1 for p in root.rglob("upload.*") if p.is_file()) if root.is_dir() else 0
+
+
+def test_uploads_take_tokens_of_the_rate_limit(make_api):
+    """Uploads and job submissions share the tenant's token bucket: with a burst of 4, three
+    uploads and a job are accepted, the next upload and the next job get 429 rate_limited with
+    Retry-After; another tenant is unaffected."""
+    api = make_api(rate_limit_per_min=1, rate_burst=4, max_active_jobs=0)
+    with api.client("acme") as c:
+        assert [_upload(c, 1000).status_code for _ in range(3)] == [201] * 3
+        assert c.post("/v1/jobs", json=SAMPLE).status_code == 202
+        for r in (_upload(c, 1000), c.post("/v1/jobs", json=SAMPLE)):
+            assert r.status_code == 429 and r.json()["code"] == "rate_limited", r.text
+            assert r.headers["content-type"].startswith("application/problem+json")
+            assert int(r.headers["retry-after"]) >= 1
+            assert "uploads" in r.json()["detail"]
+        # a refused upload stores nothing
+        assert _upload_files(api, "acme") == 3
+    with api.client("globex") as c:
+        assert _upload(c, 1000).status_code == 201
+        assert c.post("/v1/jobs", json=SAMPLE).status_code == 202
+    print(
+        "S16: uploads share the bucket: 3 uploads + 1 job at a burst of 4, then the next "
+        "upload and job 429 rate_limited with Retry-After, nothing stored; second key unaffected"
+    )
+
+
+def test_uploads_count_against_the_stored_bytes_quota(make_api):
+    """An upload's bytes count against the tenant's stored-bytes quota from its acceptance
+    until it expires: one that would go beyond the quota gets 429 quota and stores nothing;
+    concurrent uploads cannot overshoot it; a job after the quota is full gets 429 quota;
+    expiry deletes the files, frees the bytes once, and the expired id no longer resolves."""
+    from worker.uploads import expire_uploads, upload_resolver
+
+    api = make_api(rate_limit_per_min=0, max_stored_mb=1)  # 1 MiB = 1,048,576 bytes
+    q = api.queue
+    with api.client("acme") as c:
+        first = _upload(c, 600_000)
+        assert first.status_code == 201, first.text
+        assert q.limits.stored_bytes("acme") == 600_000
+        r = _upload(c, 600_000)
+        assert r.status_code == 429 and r.json()["code"] == "quota", r.text
+        assert int(r.headers["retry-after"]) > 0 and "MiB" in r.json()["detail"]
+        assert q.limits.stored_bytes("acme") == 600_000 and _upload_files(api, "acme") == 1
+
+        async def concurrent():
+            async with api.async_client("acme") as ac:
+                data = b"0 0 0 0 0 1\n" * 10_000  # 120,000 bytes
+                return await asyncio.gather(
+                    *(ac.post("/v1/uploads", files={"file": ("p.xyz", data)}) for _ in range(8))
+                )
+
+        codes = [r.status_code for r in asyncio.run(concurrent())]
+        # 600,000 + 3 * 120,000 = 960,000 fits, a fourth (1,080,000) does not
+        assert codes.count(201) == 3 and codes.count(429) == 5, codes
+        assert q.limits.stored_bytes("acme") == 960_000 and _upload_files(api, "acme") == 4
+        assert c.post("/v1/jobs", json=SAMPLE).status_code == 202  # 960,000 < 1 MiB
+        full = _upload(c, 100_000)
+        assert full.status_code == 429 and full.json()["code"] == "quota"
+        resolve = upload_resolver(q.redis, q.store, api.settings.key_prefix, "acme")
+        assert resolve(first.json()["id"]) is not None
+
+        later = time.time() + api.settings.retention_s + 10
+        gone = expire_uploads(q.redis, q.store, api.settings.key_prefix, later)
+        assert len(gone) == 4 and all(t == "acme" for t, _ in gone)
+        assert expire_uploads(q.redis, q.store, api.settings.key_prefix, later) == []  # once
+        assert q.limits.stored_bytes("acme") == 0 and _upload_files(api, "acme") == 0
+        assert resolve(first.json()["id"]) is None
+        files = {"type": "file", "upload": first.json()["id"], "as": "points"}
+        r = c.post("/v1/jobs:validate", json={**SAMPLE, "domain": files})
+        assert r.status_code == 422 and r.json()["errors"][0]["path"] == "domain.upload", r.text
+        assert _upload(c, 600_000).status_code == 201
+        assert q.reap()["expired_uploads"] == 0  # the reaper's pass runs the same expiry
+    with api.client("globex") as c:
+        assert _upload(c, 1_000_000).status_code == 201  # a quota of its own
+    print(
+        "S18: uploads count as stored bytes: at a quota of 1 MiB an upload beyond it gets 429 "
+        "quota, nothing stored; 8 concurrent 120 kB uploads on 600 kB: 3 accepted (960 kB), 5 "
+        "refused; expiry removed the 4 uploads and freed their bytes once"
+    )
