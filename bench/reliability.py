@@ -66,7 +66,7 @@ SCENARIOS = [
     (
         "R8",
         "`meshgen serve` + embedded Redis SIGKILLed, restarted",
-        "100/100 survive, no orphan Redis",
+        "100/100 survive, workers back <= 10 s after the restart, no orphan Redis",
         "test_chaos.py::test_r8_serve_restart_on_embedded_redis",
     ),
     (
@@ -326,9 +326,8 @@ def r8(env: Env) -> str:
 
     got = serve_restart(env.tmp / "r8", n_queued=100, n_running=2)
     text = (
-        f"{got['survived']}/100 queued survived, the API answered {got['restart_s']:.1f} s after "
-        f"the restart, a worker was ready {got['workers_ready_s']:.1f} s later, the workers "
-        f"resumed {got['resumed_after_s']:.1f} s after that, "
+        f"{got['survived']}/100 queued survived, the API answered {got['restart_s']:.1f} s and "
+        f"the workers resumed {got['resumed_after_s']:.1f} s after the restart of meshgen serve, "
         f"{got['succeeded']}/102 succeeded, orphaned redis-server: "
         f"{'yes' if got['orphan_redis'] else 'no'}"
     )

@@ -1,8 +1,12 @@
 """Pre-flight estimate of a job: volume, boundary area, vertex count, and the limits.
 
 Runs before any meshing, in well under a second for the benchmark cases: the domain is sampled at
-``2^16`` scrambled Sobol points of its box grown by the band half-width ``b`` (a fixed scramble
-seed, so the estimate of a job never changes). From the samples:
+the first ``2^16`` points of the R3 low-discrepancy sequence (Roberts' generalized golden ratio:
+``frac(1/2 + n alpha)`` with ``alpha_k = phi^-k``, ``phi^4 = phi + 1``) in its box grown by the
+band half-width ``b`` (the same points every time, so the estimate of a job never changes; the
+scrambled Sobol points of ``scipy.stats`` used before gave the same volumes within 1 % and areas
+and vertex counts within 2.5 % on the benchmark and reference shapes, but importing
+``scipy.stats`` took 0.8 s of every worker's warm-up). From the samples:
 
 - ``volume = |sampled box| * share of samples inside the bounds with u < 0``;
 - ``area = |sampled box| * share of samples with |u|/|g| < b``, divided by ``2 b``, where
@@ -22,7 +26,7 @@ seed, so the estimate of a job never changes). From the samples:
   by one Newton step, with the curvatures from central differences of the unit normal (step
   ``0.05 h``). Without it a sphere of radius 2 h was estimated at 46 vertices and meshed with
   103; with it, the 24 reference shapes of ``tests/reliability/shapes.py`` meshed at coarse h
-  have 0.81 to 1.03 times the estimated count (S5 of RELIABILITY.md asks for 0.5 to 2).
+  have 0.80 to 1.03 times the estimated count (S5 of RELIABILITY.md asks for 0.5 to 2).
 
 Limits: an unbounded domain without ``options.bounds`` is refused (``SpecError`` at ``domain``),
 ``h`` below ``1e-4`` of the box diameter is refused (``LimitError``, "h is too fine"), a box
@@ -32,12 +36,12 @@ without any inside sample is refused (``EmptyDomainError``), and so is an estima
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import qmc
 
 from meshing._typing import FloatArray
 from meshing.compile import compile_domain
@@ -51,7 +55,7 @@ log = logging.getLogger(__name__)
 DEFAULT_MAX_VERTICES = 1_000_000
 """Default vertex cap."""
 SAMPLES_LOG2 = 16
-"""log2 of the number of Sobol samples."""
+"""log2 of the number of samples."""
 MIN_H_REL = 1e-4
 """Smallest accepted h relative to the diameter of the bounds."""
 SEED_LAYER = 2 * 0.1 * 1.2
@@ -103,6 +107,17 @@ def _bounds(f, options) -> tuple[FloatArray, FloatArray, bool]:
         )
         raise SpecError(f"domain: {msg}", errors=[("domain", msg)])
     return lo, hi, given is not None
+
+
+@functools.cache
+def _unit_samples() -> FloatArray:
+    """The first 2^SAMPLES_LOG2 points of the R3 sequence in the unit cube, (n, 3) (read-only)."""
+    phi = 1.2207440846057596  # the real root of x^4 = x + 1
+    alpha = phi ** -np.arange(1.0, 4.0)
+    n = np.arange(1, 2**SAMPLES_LOG2 + 1, dtype=np.float64)[:, None]
+    unit = np.mod(0.5 + n * alpha, 1.0)
+    unit.flags.writeable = False
+    return unit
 
 
 def _refined_per_area(f, x: FloatArray, u: FloatArray, g: FloatArray, sizing) -> FloatArray:
@@ -181,7 +196,7 @@ def preflight(
     band = 0.5 * max(h_min, 0.01 * diameter)
     slo, shi = lo - band, hi + band
     box_volume = float(np.prod(shi - slo))
-    unit = qmc.Sobol(d=3, scramble=True, seed=0).random_base2(SAMPLES_LOG2)
+    unit = _unit_samples()
     x = slo + unit * (shi - slo)
     u, g = f.eval(x)
     dist = u / np.maximum(np.linalg.norm(g, axis=1), 1e-300)

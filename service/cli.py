@@ -57,11 +57,8 @@ def serve(host: str, port: int, workers: int | None) -> None:
     serves one local tenant. The web page is at /; in a source checkout its scripts are built
     first when npm is installed.
     """
-    import uvicorn
-
-    from service.app import create_app
     from service.auth import Keyring
-    from worker.embedded import EmbeddedRedis
+    from worker.embedded import EmbeddedRedis, free_port
     from worker.runner import run_workers
     from worker.settings import Settings
 
@@ -74,12 +71,9 @@ def serve(host: str, port: int, workers: int | None) -> None:
             "`meshgen keys create --tenant NAME` or listen on 127.0.0.1"
         )
     _log_setup()
-    from service.webbuild import ensure_built
-
-    ensure_built()  # a source checkout with npm serves a current web page
     embedded = None
     if not settings.redis_url:
-        embedded = EmbeddedRedis(settings.data_dir / "redis").start()
+        embedded = EmbeddedRedis(settings.data_dir / "redis", port=free_port())
         settings = settings.model_copy(update={"redis_url": embedded.url})
     stop = threading.Event()
     supervisor = threading.Thread(
@@ -90,7 +84,17 @@ def serve(host: str, port: int, workers: int | None) -> None:
         daemon=True,
     )
     try:
+        # the workers first: their warm-up (2-5 s) overlaps the start of Redis and of the API,
+        # and they wait for Redis after it (R8: resumption within 10 s of a restart)
         supervisor.start()
+        if embedded is not None:
+            embedded.start()
+        import uvicorn
+
+        from service.app import create_app
+        from service.webbuild import ensure_built
+
+        ensure_built()  # a source checkout with npm serves a current web page
         where = f"embedded Redis {embedded.url}" if embedded else "Redis at MESHGEN_REDIS_URL"
         tenant = "one local tenant, no API key" if keyring.open_mode else "API keys required"
         click.echo(

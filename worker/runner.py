@@ -286,6 +286,22 @@ def warm_up() -> None:
     log.info("worker warm-up took %.1f s", time.monotonic() - t0)
 
 
+def wait_for_redis(redis: Redis, timeout: float = 60.0) -> None:
+    """Wait until Redis answers (``meshgen serve`` starts the workers before its embedded Redis,
+    so their warm-up overlaps its start); after ``timeout`` the worker starts anyway and RQ's
+    own retries take over."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            redis.ping()
+            return
+        except (RedisConnectionError, RedisTimeoutError):
+            if time.monotonic() > deadline:
+                log.warning("Redis did not answer within %.0f s", timeout)
+                return
+            time.sleep(0.05)
+
+
 def connect(settings: Settings) -> Redis:
     if not settings.redis_url:
         raise SystemExit("meshgen worker: MESHGEN_REDIS_URL is not set")
@@ -307,7 +323,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     redis = connect(settings)
     warm_up()
-
+    wait_for_redis(redis)
     w = MeshWorker([settings.queue], connection=redis, settings=settings, name=args.name)
     w.work(burst=args.burst, logging_level="INFO", with_scheduler=False)
 
@@ -332,16 +348,23 @@ def worker_command() -> list[str]:
     return [sys.executable, "-m", "worker"]
 
 
-def _term_with_parent() -> None:  # in the child, between fork and exec
+def _kill_with_parent() -> None:  # in the child, between fork and exec
     try:
-        ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     except (OSError, AttributeError):  # pragma: no cover - not Linux
         pass
 
 
 def _spawn(env: dict[str, str]) -> subprocess.Popen:
-    """A worker process that gets SIGTERM if its supervisor dies (no orphaned workers)."""
-    return subprocess.Popen(worker_command(), env=env, preexec_fn=_term_with_parent)
+    """A worker process that is SIGKILLed if its supervisor dies (its horse dies with it).
+
+    A supervisor that dies without stopping its workers crashed (a clean stop is
+    :func:`stop_processes`): the reaper re-runs their jobs once the service is back. With
+    SIGTERM (a warm shutdown) an orphaned worker went on meshing its job to the end, unable to
+    commit it (an embedded Redis comes back on another port) but taking the CPU the restart
+    needs: after ``meshgen serve`` was SIGKILLed, two such horses held both cores for 5 s and
+    the restarted service answered 5 s later than it does without them."""
+    return subprocess.Popen(worker_command(), env=env, preexec_fn=_kill_with_parent)
 
 
 def run_workers(

@@ -276,30 +276,29 @@ def serve_restart(
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         wait_for(lambda: not alive(redis_pid), 5, 0.05, "the embedded Redis to be gone")
-        t_start = time.time()
+        t_start = time.time()  # the restart: from here the workers must resume within 10 s
         proc = start_serve(env, port, workers=n_running)
         wait_ready(url, proc, workers=False)
         t_api = time.time()  # the API answers: its embedded Redis is back
-        wait_ready(url, proc)
-        # a worker is registered (its warm-up, which takes from 2 to 30 s with the machine's
-        # load, is behind it): from here the workers must resume within seconds
-        t_up = time.time()
+        from datetime import datetime
+
+        def at(doc: dict, key: str) -> float | None:
+            if not doc.get(key):
+                return None
+            return datetime.fromisoformat(doc[key].replace("Z", "+00:00")).timestamp()
+
         with httpx.Client(base_url=url, timeout=30) as c:
             states = [c.get(f"/v1/jobs/{i}") for i in running + queued]
             survived = sum(r.status_code == 200 for r in states[n_running:])
 
             def resumed():
-                starts = []
-                for i in queued:
-                    doc = c.get(f"/v1/jobs/{i}").json()
-                    if doc.get("started_at"):
-                        starts.append(doc["started_at"])
+                # the first attempt started after the restart: a queued job, or a re-run of
+                # one that was running (its started_at is that of its latest attempt)
+                starts = [at(c.get(f"/v1/jobs/{i}").json(), "started_at") for i in running + queued]
+                starts = [t for t in starts if t is not None and t > t_start]
                 return min(starts) if starts else None
 
-            first = wait_for(resumed, 60, 0.2, "a worker to start a queued job")
-            from datetime import datetime
-
-            first_t = datetime.fromisoformat(first.replace("Z", "+00:00")).timestamp()
+            first_t = wait_for(resumed, 60, 0.1, "a worker to start a job after the restart")
 
             if not finish:
 
@@ -324,9 +323,8 @@ def serve_restart(
             "queued": n_queued,
             "running": n_running,
             "survived": survived,
-            "resumed_after_s": first_t - t_up,
+            "resumed_after_s": first_t - t_start,
             "restart_s": t_api - t_start,
-            "workers_ready_s": t_up - t_api,
             "succeeded": sum(d["state"] == "succeeded" for d in docs),
             "canceled": sum(d["state"] == "canceled" for d in docs),
             "orphan_redis": alive(redis_child),

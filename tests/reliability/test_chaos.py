@@ -46,8 +46,7 @@ def test_r8_serve_restart_on_embedded_redis(tmp_path):
     assert not got["orphan_redis"], got
     print(
         f"R8: meshgen serve and its embedded Redis SIGKILLed with 100 queued and 2 running: "
-        f"{got['survived']}/100 survived, the API answered {got['restart_s']:.1f} s after its "
-        f"restart, a worker was ready {got['workers_ready_s']:.1f} s later and the workers "
-        f"resumed {got['resumed_after_s']:.1f} s after that, no orphaned redis-server after "
-        "Ctrl-C"
+        f"{got['survived']}/100 survived, the API answered {got['restart_s']:.1f} s and the "
+        f"workers resumed {got['resumed_after_s']:.1f} s after the restart of meshgen serve, "
+        "no orphaned redis-server after Ctrl-C"
     )
