@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from meshing._typing import FloatArray
+from meshing.flips import FlipStats, remove_edges
 from meshing.mend import CollapseStats, collapse_pinned_edges
 
 THETA = 0.8
@@ -683,6 +684,11 @@ def _signed_volumes6(points: FloatArray, tets: np.ndarray) -> FloatArray:
     return np.einsum("mi,mi->m", np.cross(q[:, 0], q[:, 1]), q[:, 2])
 
 
+FLIP_FLOOR = 15.0
+"""Before the optimization, interior edges of tets whose quality (min dihedral, 180 - max
+dihedral) is below this many degrees are removed when that improves the worst tet around them
+(:func:`meshing.flips.remove_edges`)."""
+
 SNAP_KEEP_VOLUME = 0.05
 """A snap may not shrink a tet below this share of its volume: three vertices of one tet
 snapped onto one crease line make it flat (measured on D6: volume ratio 4e-14, 0/180 degrees,
@@ -1293,10 +1299,12 @@ def optimize_mesh(
 ) -> OptimizeResult:
     """Move the vertices, connectivity fixed, to minimize the distortion functional F.
 
-    With slip boundaries and ``collapse``, short edges from a crease or corner vertex to
-    another boundary vertex are first collapsed (:func:`meshing.mend.collapse_pinned_edges`):
-    no move of a vertex held on its crease repairs the needles they make. That is the only
-    change of connectivity; the result carries the tets it was optimized on.
+    With ``collapse``, the connectivity is first improved where no vertex move can help: with
+    slip boundaries, short edges from a crease or corner vertex to another boundary vertex are
+    collapsed (:func:`meshing.mend.collapse_pinned_edges`: no move of a vertex held on its
+    crease repairs the needles they make); then interior edges of slivers are removed
+    (:func:`meshing.flips.remove_edges`, the boundary unchanged). The result carries the tets
+    it was optimized on.
 
     Phase 1 minimizes F of the paper (with the eps-continuation while tets are inverted) until
     its relative decrease falls below ``SWITCH_FTOL`` (``FTOL`` without sharpening); phase 2
@@ -1327,7 +1335,7 @@ def optimize_mesh(
     sharpen : bool
         Run phase 2.
     collapse : bool
-        Collapse pinned short edges first (slip boundaries only).
+        Collapse pinned short edges (slip boundaries only) and remove sliver edges first.
     progress : callable ``(iteration, total, info)``, optional
         Called after every iteration; ``info`` has ``phase``, ``min_dihedral``,
         ``max_dihedral``, ``F``, ``eps``, ``inverted``, ``tau``, ``lambda``, ``frozen``.
@@ -1364,6 +1372,8 @@ def optimize_mesh(
     Z, cons, snap = classify_boundary(f, Z, tets, faces, bmask, size_v, boundary)
     kept = np.arange(n)
     collapsed = CollapseStats()
+    # on a valid mesh only: a tangled one is untangled first, connectivity as given
+    collapse = collapse and inverted_before == 0
     if collapse and boundary == "slip" and len(faces):
         Z, tets, kept = collapse_pinned_edges(
             Z, tets, cons.nref, f, lambda x: F_SCALE * _sizes(sizing, x), stats=collapsed
@@ -1373,6 +1383,11 @@ def optimize_mesh(
             points_in, size_v = points_in[kept], size_v[kept]
             faces, bmask = boundary_vertices(tets, None, len(kept))
             n, m = Z.shape[0], tets.shape[0]
+    flipped = FlipStats()
+    if collapse:
+        # interior edges only: the boundary faces and the constraints stay as they are
+        tets = remove_edges(Z, tets, FLIP_FLOOR, stats=flipped)
+        m = tets.shape[0]
     system = ReducedSystem(tets, cons.ncol)
     delta = _SEARCH_REL * float(size_v[bmask].max(initial=size_v.max(initial=1.0)))
     u0, g0 = (
@@ -1516,6 +1531,7 @@ def optimize_mesh(
         "vertices": cons.counts(),
         "snapping": snap,
         "collapsed": dataclasses.asdict(collapsed),
+        "edges_removed": dataclasses.asdict(flipped),
         "reduced_dof": system.ndof,
         "hessians_computed": cache.computed,
         "history": history,

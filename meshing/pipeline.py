@@ -189,6 +189,7 @@ def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
         "F_after": st["F_after"],
         "vertices": st["vertices"],
         "collapsed": st["collapsed"],
+        "edges_removed": st["edges_removed"],
         "fidelity_before": before,
         "fidelity_after": after,
     }

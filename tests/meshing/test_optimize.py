@@ -323,7 +323,7 @@ def test_slip_reaches_a_valid_better_mesh_and_reports_progress(d2, d2_slip):
     assert st["min_dihedral_after"] > max(st["min_dihedral_before"], 15.0)
     assert st["max_dihedral_after"] < min(st["max_dihedral_before"], 160.0)
     assert st["F_after"] < st["F_before"]
-    dih = dihedral_angles(res.points, result.tets)
+    dih = dihedral_angles(res.points, res.tets)
     assert dih.min() == pytest.approx(st["min_dihedral_after"])
     # progress: once per iteration, in order, with the documented fields
     assert [c[0] for c in calls] == list(range(1, st["iterations"] + 1))
@@ -334,7 +334,7 @@ def test_slip_reaches_a_valid_better_mesh_and_reports_progress(d2, d2_slip):
     # volume and boundary are kept
     v0, v1 = (
         tet_volumes(result.points, result.tets).sum(),
-        tet_volumes(res.points, result.tets).sum(),
+        tet_volumes(res.points, res.tets).sum(),
     )
     assert abs(v1 - v0) / v0 < 0.005
 
@@ -395,7 +395,7 @@ def _untangle(result, f, sizing, h, at_least):
     assert st["inverted_before"] == inverted
     assert st["eps_schedule"][0] > 0  # the continuation ran
     assert st["inverted_after"] == 0
-    assert np.all(tet_volumes(res.points, result.tets) > 0)
+    assert np.all(tet_volumes(res.points, res.tets) > 0)
     assert st["min_dihedral_after"] >= 15.0
     return st
 

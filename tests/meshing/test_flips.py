@@ -1,0 +1,87 @@
+"""Edge removal: rings closed, the best triangulation found, the boundary and volume kept."""
+
+import numpy as np
+
+from meshing.delaunay import delaunay, signed_volumes6
+from meshing.flips import FlipStats, best_triangulation, edge_ring, remove_edges, tet_quality
+from meshing.quality import boundary_faces
+
+
+def ring_mesh(m, height=1.0, radius=1.0, jitter=0.0, seed=0):
+    """``m`` tets around the edge from (0, 0, -height) to (0, 0, height)."""
+    rng = np.random.default_rng(seed)
+    ang = 2 * np.pi * np.arange(m) / m + rng.uniform(-jitter, jitter, m)
+    ring = np.column_stack([radius * np.cos(ang), radius * np.sin(ang), np.zeros(m)])
+    points = np.vstack([[0.0, 0.0, -height], [0.0, 0.0, height], ring])
+    tets = np.array([[0, 1, 2 + i, 2 + (i + 1) % m] for i in range(m)])
+    return points, tets
+
+
+def faces_set(tets):
+    return {tuple(sorted(f)) for f in boundary_faces(tets)[0].tolist()}
+
+
+def test_edge_ring_orders_the_polygon_around_the_edge():
+    points, tets = ring_mesh(5)
+    assert (signed_volumes6(points, tets) > 0).all()
+    ring = edge_ring(0, 1, tets[np.random.default_rng(1).permutation(5)])
+    # counter-clockwise seen from q = (0, 0, 1), starting anywhere
+    start = ring.index(2)
+    assert ring[start:] + ring[:start] == [2, 3, 4, 5, 6]
+    assert edge_ring(0, 1, tets[:4]) is None  # an open ring (a boundary edge)
+
+
+def test_three_two_flip_of_a_long_edge():
+    # three flat tets around a long edge: the 3-2 flip gives two good tets
+    points, tets = ring_mesh(3, height=3.0)
+    before = tet_quality(points, tets).min()
+    stats = FlipStats()
+    out = remove_edges(points, tets, floor=30.0, stats=stats)
+    assert stats.removed == 1 and len(out) == 2
+    assert (signed_volumes6(points, out) > 0).all()
+    assert tet_quality(points, out).min() > before
+    assert faces_set(out) == faces_set(tets)
+    assert np.isclose(signed_volumes6(points, out).sum(), signed_volumes6(points, tets).sum())
+
+
+def testbest_triangulation_is_optimal_on_a_hexagon():
+    points, tets = ring_mesh(6, height=0.3, jitter=0.2, seed=3)
+    ring = edge_ring(0, 1, tets)
+    score, tris = best_triangulation(points, 0, 1, ring)
+    assert len(tris) == 4
+    # brute force over the 14 triangulations of the hexagon (fans and zigzags alike)
+    m = len(ring)
+
+    def triangulations(i, k):
+        if k - i < 2:
+            return [[]]
+        out = []
+        for j in range(i + 1, k):
+            for a in triangulations(i, j):
+                for b in triangulations(j, k):
+                    out.append(a + b + [(ring[i], ring[j], ring[k])])
+        return out
+
+    best = -np.inf
+    all_t = triangulations(0, m - 1)
+    assert len(all_t) == 14
+    for tri in all_t:
+        new = np.array([[i, k, j, 0] for i, j, k in tri] + [[i, j, k, 1] for i, j, k in tri])
+        if (signed_volumes6(points, new) <= 0).any():
+            continue
+        best = max(best, tet_quality(points, new).min())
+    assert np.isclose(score, best)
+
+
+def test_remove_edges_keeps_a_delaunay_mesh_valid_and_its_boundary():
+    rng = np.random.default_rng(7)
+    points = rng.random((400, 3))
+    tets = delaunay(points)
+    stats = FlipStats()
+    out = remove_edges(points, tets, floor=20.0, stats=stats)
+    assert stats.removed > 0
+    assert (signed_volumes6(points, out) > 0).all()
+    assert faces_set(out) == faces_set(tets)
+    assert np.isclose(signed_volumes6(points, out).sum(), signed_volumes6(points, tets).sum())
+    # every removal raised the worst tet around its edge: the worst tet is no worse
+    assert tet_quality(points, out).min() >= tet_quality(points, tets).min()
