@@ -34,6 +34,8 @@ class FlipStats:
     tets_before: int = 0
     tets_after: int = 0
     rounds: int = 0
+    peeled: int = 0
+    """boundary slivers removed (:func:`peel_slivers`)"""
 
 
 def tet_quality(points: FloatArray, tets: IntArray) -> FloatArray:
@@ -196,3 +198,55 @@ def remove_edges(
         tets = np.concatenate([tets[alive], *added])
     stats.tets_after = len(tets)
     return tets
+
+
+def peel_slivers(
+    points: FloatArray,
+    tets: IntArray,
+    floor: float,
+    boundary_vertex: np.ndarray,
+    stats: FlipStats | None = None,
+) -> IntArray:
+    """Remove boundary slivers that no vertex move or edge removal repairs.
+
+    A tet of quality below ``floor`` whose four vertices lie on the boundary and two of whose
+    faces are boundary faces is four nearly coplanar surface points (it fills a crack or
+    flips a surface diagonal): removing it swaps its two boundary faces for its other two. It is
+    removed when the edge those two share is not already on the boundary (the surface stays a
+    2-manifold) and every vertex keeps a tet.
+
+    boundary_vertex : (n,) bool
+    returns : (m', 4) int
+    """
+    stats = stats if stats is not None else FlipStats()
+    n = len(points)
+    qual = tet_quality(points, tets)
+    cand = np.flatnonzero((qual < floor) & boundary_vertex[tets].all(axis=1))
+    if len(cand) == 0:
+        return tets
+    keys = face_keys(tets, n)
+    uniq, counts = np.unique(keys.ravel(), return_counts=True)
+    onb = np.isin(keys, uniq[counts == 1])  # (m, 4) boundary faces
+    cand = cand[onb[cand].sum(axis=1) == 2]
+    if len(cand) == 0:
+        return tets
+    bt, bl = np.nonzero(onb)
+    bfaces = tets[bt[:, None], FACE_TABLE[bl]]
+    be = np.sort(bfaces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    bedge = set((be[:, 0] * n + be[:, 1]).tolist())
+    uses = np.bincount(tets.ravel(), minlength=n)
+    alive = np.ones(len(tets), dtype=bool)
+    touched = np.zeros(n, dtype=bool)
+    for t in cand[np.argsort(qual[cand], kind="stable")].tolist():
+        v = tets[t]
+        if touched[v].any() or (uses[v] <= 1).any():
+            continue
+        # the two interior faces, opposite the other two vertices, share the edge of these
+        p, q = sorted(int(x) for x in v[onb[t]])
+        if p * n + q in bedge:
+            continue
+        alive[t] = False
+        touched[v] = True
+        uses[v] -= 1
+        stats.peeled += 1
+    return tets[alive]

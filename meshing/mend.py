@@ -24,7 +24,7 @@ import numpy as np
 
 from meshing._typing import FloatArray, IntArray
 from meshing.delaunay import EDGE_TABLE, FACE_TABLE, face_keys
-from meshing.flips import MAX_RING, best_triangulation, edge_ring, tet_quality
+from meshing.flips import tet_quality
 from meshing.quality import boundary_faces, surface_check
 
 FACE_SAMPLES = np.array(
@@ -39,10 +39,12 @@ FACE_SAMPLES = np.array(
 the points (4, 1, 1)/6 towards each vertex."""
 
 
-MEND_MIN_DIHEDRAL = 15.0
-"""Added tets have a quality (min dihedral, 180 - max dihedral) of 15 degrees or better, or
-get it by an edge removal (measured on D3 and D5: tets that filled cracks came out at 4-7
-degrees and stayed there after optimization)."""
+MEND_MIN_DIHEDRAL = 0.0
+"""Added tets need no quality: a tet that fills a crack between surface vertices is a sliver
+of four surface points, which the optimize stage repairs by an edge removal or takes out again
+(:func:`meshing.flips.peel_slivers`). Measured on the bench's self-organized meshes: with 15
+degrees asked of them, D3, D5, D6 and D7 kept two-sided distances of 0.155-0.418 h; with
+none, 0.119-0.142 h, and the optimized meshes reach 11.6 (D6) and 19.8 degrees or more."""
 
 
 @dataclass
@@ -168,32 +170,11 @@ def mend_boundary(
     if not ok0 or worst <= tol:
         return kept
 
-    stars = _Stars(tets_all, n)
-
-    def flippable(t: int) -> bool:
-        """Whether, once ``t`` is added, removing one of its edges (which the tets around it
-        then enclose) leaves tets of quality ``min_dihedral`` or better: the optimizer's edge
-        removal (:func:`meshing.flips.remove_edges`) will find that."""
-        for a, b in EDGE_TABLE.tolist():
-            p, q = int(tets_all[t, a]), int(tets_all[t, b])
-            around = np.intersect1d(stars(p), stars(q))
-            around = around[inmesh[around] | (around == t)]
-            if len(around) < 3 or len(around) > MAX_RING:
-                continue
-            ring = edge_ring(p, q, tets_all[around])
-            if ring is not None and best_triangulation(points, p, q, ring)[0] >= min_dihedral:
-                return True
-        return False
-
     def inside(t: IntArray) -> np.ndarray:
         """Tets fit to add: no point of them (centroid, face centroids, edge midpoints) lies
         outside by more than ``tol * M f``, so they bury no part of the true surface, and
-        their quality (:func:`meshing.flips.tet_quality`) is ``min_dihedral`` or better, or
-        can be made so by removing one of their edges: a sliver that fills a crack between
-        surface vertices is pinned, no vertex move repairs it."""
+        their quality (:func:`meshing.flips.tet_quality`) is ``min_dihedral`` or better."""
         fit = tet_quality(points, tets_all[t]) >= min_dihedral
-        for i in np.flatnonzero(~fit):
-            fit[i] = flippable(int(t[i]))
         p = points[tets_all[t]]  # (j, 4, 3)
         x = np.concatenate(
             [

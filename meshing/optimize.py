@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from meshing._typing import FloatArray
-from meshing.flips import FlipStats, remove_edges
+from meshing.flips import FlipStats, peel_slivers, remove_edges
 from meshing.mend import CollapseStats, collapse_pinned_edges
 
 THETA = 0.8
@@ -1387,6 +1387,12 @@ def optimize_mesh(
     if collapse:
         # interior edges only: the boundary faces and the constraints stay as they are
         tets = remove_edges(Z, tets, FLIP_FLOOR, stats=flipped)
+        if boundary == "slip":
+            # slivers of four surface points: what a crack filler left that no flip repairs
+            m_before = tets.shape[0]
+            tets = peel_slivers(Z, tets, FLIP_FLOOR, bmask, stats=flipped)
+            if tets.shape[0] < m_before:
+                faces, _ = boundary_vertices(tets, None, n)
         m = tets.shape[0]
     system = ReducedSystem(tets, cons.ncol)
     delta = _SEARCH_REL * float(size_v[bmask].max(initial=size_v.max(initial=1.0)))

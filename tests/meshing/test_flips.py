@@ -3,7 +3,14 @@
 import numpy as np
 
 from meshing.delaunay import delaunay, signed_volumes6
-from meshing.flips import FlipStats, best_triangulation, edge_ring, remove_edges, tet_quality
+from meshing.flips import (
+    FlipStats,
+    best_triangulation,
+    edge_ring,
+    peel_slivers,
+    remove_edges,
+    tet_quality,
+)
 from meshing.quality import boundary_faces
 
 
@@ -85,3 +92,36 @@ def test_remove_edges_keeps_a_delaunay_mesh_valid_and_its_boundary():
     assert np.isclose(signed_volumes6(points, out).sum(), signed_volumes6(points, tets).sum())
     # every removal raised the worst tet around its edge: the worst tet is no worse
     assert tet_quality(points, out).min() >= tet_quality(points, tets).min()
+
+
+def valley_with_filler():
+    """Two tets under a valley along the edge a-c, and the flat tet that fills the valley."""
+    a, c = [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]
+    b, d = [0.0, -1.0, 0.05], [0.0, 1.0, 0.05]
+    points = np.array([a, b, c, d, [0.0, 0.0, -1.0]])
+    tets = np.array([[0, 1, 2, 4], [0, 2, 3, 4], [0, 1, 2, 3]])
+    v = signed_volumes6(points, tets)
+    tets[v < 0] = tets[v < 0][:, [1, 0, 2, 3]]
+    return points, tets
+
+
+def test_peel_takes_out_a_flat_filler_of_surface_points():
+    points, tets = valley_with_filler()
+    assert tet_quality(points, tets[2:]).min() < 5
+    stats = FlipStats()
+    out = peel_slivers(points, tets, 15.0, np.ones(len(points), dtype=bool), stats=stats)
+    assert stats.peeled == 1
+    assert {tuple(sorted(t)) for t in out.tolist()} == {(0, 1, 2, 4), (0, 2, 3, 4)}
+    # a tet with a vertex off the boundary is no surface sliver: it stays
+    off = np.array([True, False, True, True, True])
+    assert len(peel_slivers(points, tets, 15.0, off)) == 3
+    # nor is one with a single boundary face
+    assert len(peel_slivers(points, tets[[0, 2]], 15.0, np.ones(5, dtype=bool))) == 2
+
+
+def test_edge_removal_repairs_the_filler_first():
+    points, tets = valley_with_filler()
+    out = remove_edges(points, tets, 15.0)
+    # the 3-2 flip of the valley edge a-c: two tets through the ridge b-d
+    assert len(out) == 2 and all({1, 3, 4} <= set(t) for t in out.tolist())
+    assert faces_set(out) == faces_set(tets)
