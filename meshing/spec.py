@@ -799,9 +799,11 @@ def _load_json(text: str | bytes | bytearray) -> Any:
             text = text.encode("utf-8", "surrogatepass")
     else:
         text = bytes(text).removeprefix(b"\xef\xbb\xbf")
-    # an array that long needs 2 bytes and a comma an item: most documents skip the scan
+    # a data array that long needs 2 bytes, a comma and a bracket an item (its items are
+    # arrays): other documents skip the scan (S6's 10^5 children have 600,000 commas but 10^5
+    # brackets; its RSS growth went from 34-44 to 68 MiB with the scan's arrays)
     if isinstance(text, bytes) and len(text) > 2 * MAX_DATA_ITEMS:
-        if text.count(b",") >= MAX_DATA_ITEMS:
+        if text.count(b",") >= MAX_DATA_ITEMS and text.count(b"[") > MAX_DATA_ITEMS:
             _refuse_long_arrays(text)
     return _parse_json(text)
 
