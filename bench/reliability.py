@@ -158,7 +158,8 @@ SCENARIOS = [
         "S16",
         "100 submits from one key at 10/min, burst 20",
         "<= 20 (+refill) accepted, 429, 2nd key ok",
-        "test_limits.py::test_rate_limit_429_and_second_key_unaffected",
+        "test_limits.py::test_rate_limit_429_and_second_key_unaffected, "
+        "test_uploads_take_tokens_of_the_rate_limit",
     ),
     (
         "S17",
@@ -170,7 +171,8 @@ SCENARIOS = [
         "S18",
         "active-job and stored-bytes quota",
         "429 quota, freed by cancel/delete/expiry",
-        "test_limits.py::test_active_job_quota_*, test_stored_bytes_*",
+        "test_limits.py::test_active_job_quota_*, test_stored_bytes_*, "
+        "test_uploads_count_against_the_stored_bytes_quota",
     ),
     (
         "L1",
@@ -371,6 +373,28 @@ def write(figures: dict[str, str], failed: list[str], args, seconds: float) -> N
         f"descriptions), {args.fuzz_seconds} s of atheris, "
         "R6/R8 with every job run to its end; the other rows are the CI profile's tests."
     )
+    out = args.out
+    text = out.read_text() if out.exists() else "# Benchmark results\n"
+    readme = args.readme
+    rtext = readme.read_text() if readme.exists() else ""
+    if args.only:
+        # the other rows keep the figures of the last full run: say when each part was measured
+        ids = ", ".join(sid for sid, *_ in SCENARIOS if sid in set(args.only))
+        partial = (
+            f" Partial run (`--only`, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, load average "
+            f"{load:.1f} at the end, {seconds / 60:.0f} min): {ids} measured again, the other "
+            "rows are those of the full run."
+        )
+        old = text.split(START, 1)[1].split(END, 1)[0] if START in text and END in text else ""
+        full = [ln for ln in old.splitlines() if ln.startswith("Reliability and security suite")]
+        head = (full[0].split(" Partial run (")[0] if full else "") + partial
+        oldnote = rtext.split(START, 1)[1].split(END, 1)[0] if START in rtext else ""
+        notes = [ln for ln in oldnote.splitlines() if ln.startswith("Last full run")]
+        note = (notes[0].split(" Last partial run")[0] if notes else "") + (
+            f" Last partial run ({ids}): {datetime.now(UTC):%Y-%m-%d}, load average {load:.1f}."
+        )
+    else:
+        note = f"Last full run: {datetime.now(UTC):%Y-%m-%d}, load average {load:.1f}."
     # the heading is inside the markers, so bench/run.py keeps the section whole
     lines = [
         START,
@@ -388,15 +412,12 @@ def write(figures: dict[str, str], failed: list[str], args, seconds: float) -> N
     lines.append(END)
     block = "\n".join(lines)
     print(block)
-    out = args.out
-    text = out.read_text() if out.exists() else "# Benchmark results\n"
     if START in text and END in text:
         before, rest = text.split(START, 1)
         text = before + block + rest.split(END, 1)[1]
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
     out.write_text(text)
-    readme = args.readme
     if readme.exists():
         rows = [
             "| id | scenario | pass criterion | last measured | CI test (`tests/reliability/`) |",
@@ -406,11 +427,10 @@ def write(figures: dict[str, str], failed: list[str], args, seconds: float) -> N
             got = figures.get(sid, "not run")
             mark = " (**FAIL**)" if sid in failed else ""
             rows.append(f"| {sid} | {what} | {criterion} | {got}{mark} | `{test}` |")
-        rtext = readme.read_text()
         if START in rtext and END in rtext:
             before, rest = rtext.split(START, 1)
-            note = f"\nLast full run: {datetime.now(UTC):%Y-%m-%d}, load average {load:.1f}.\n\n"
-            rtext = before + START + note + "\n".join(rows) + "\n" + END + rest.split(END, 1)[1]
+            body = f"\n{note.strip()}\n\n" + "\n".join(rows) + "\n"
+            rtext = before + START + body + END + rest.split(END, 1)[1]
             readme.write_text(rtext)
 
 
