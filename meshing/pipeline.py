@@ -151,13 +151,12 @@ def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
     res = optimize_mesh(
         points, tets, f, sizing, boundary=boundary, faces=faces, progress=on_iter, cancel=cancel
     )
-    if len(res.kept) < len(points):
+    new_tets, new_faces = res.tets, faces
+    if res.tets.shape != tets.shape or not np.array_equal(res.tets, tets):
+        # collapses, edge removals or peels: the boundary faces of the new tets
         from meshing.quality import boundary_faces
 
-        new_tets = res.tets
         new_faces = boundary_faces(new_tets)[0]
-    else:
-        new_tets, new_faces = tets, faces
     after = _fidelity(f, res.points, new_tets, new_faces, h)
     st = res.stats
     problems = []

@@ -121,3 +121,24 @@ def test_sizing_field_grades_the_mesh():
     assert fine < 0.6 * coarse_
     uniform = generate({**job, "sizing": {"h": 0.25}})
     assert len(result.points) > 1.3 * len(uniform.points)
+
+
+def test_the_result_is_the_optimized_connectivity():
+    """The optimize stage may change tets (collapses, edge removals, peels): the result, its
+    boundary faces and its report describe the tets it optimized."""
+    from meshing.quality import boundary_faces, dihedral_angles, tet_volumes
+
+    result = generate(coarse("D2", 0.2))  # 7 sliver edges removed before the optimization
+    opt = result.report["optimization"]
+    assert opt["accepted"]
+    changed = opt["edges_removed"]["removed"] + opt["collapsed"]["collapsed"]
+    changed += opt["edges_removed"]["peeled"]
+    assert changed > 0  # this case exercises the connectivity change
+    assert len(result.organized_tets) != len(result.tets) or not np.array_equal(
+        result.organized_tets, result.tets
+    )
+    assert (tet_volumes(result.points, result.tets) > 0).all()
+    faces = {tuple(sorted(f)) for f in boundary_faces(result.tets)[0].tolist()}
+    assert faces == {tuple(sorted(f)) for f in result.faces.tolist()}
+    dih = dihedral_angles(result.points, result.tets)
+    assert dih.min() == pytest.approx(result.report["dihedral_min_deg"])
