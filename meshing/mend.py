@@ -23,7 +23,7 @@ from itertools import combinations
 import numpy as np
 
 from meshing._typing import FloatArray, IntArray
-from meshing.delaunay import EDGE_TABLE, FACE_TABLE, face_keys
+from meshing.delaunay import EDGE_TABLE, FACE_TABLE, face_keys, signed_volumes6
 from meshing.flips import tet_quality
 from meshing.quality import boundary_faces, surface_check
 
@@ -288,12 +288,6 @@ class CollapseStats:
     rounds: int = 0
 
 
-def _signed_vol6(points: FloatArray, tets: IntArray) -> FloatArray:
-    p = points[tets]
-    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    return np.einsum("ij,ij->i", a, np.cross(b, c))
-
-
 class _Stars:
     """The cells around each vertex: ``stars(v) -> (k,) int`` row indices of ``cells``."""
 
@@ -419,7 +413,7 @@ def collapse_pinned_edges(
             both, moved = sg[has_s], sg[~has_s]
             cand = tets[moved].copy()
             cand[cand == g] = s
-            if (_signed_vol6(points, cand) <= 0).any():
+            if (signed_volumes6(points, cand) <= 0).any():
                 stats.refused_volume += 1
                 continue
             fg, fs = bfaces[bstar(g)], bfaces[bstar(s)]
