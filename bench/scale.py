@@ -226,6 +226,11 @@ def _organize_cell(r: dict, top: int = 4) -> str:
     return ", ".join(f"{k} {v:.0f}" for k, v in best)
 
 
+def _load_cell(r: dict) -> str:
+    a, b = r.get("load_before"), r.get("load_after")
+    return " / ".join("-" if x is None else f"{x:.1f}" for x in (a, b))
+
+
 def dominant(r: dict) -> str:
     """The stage (and organize sub-step) that took the most time at one size."""
     st = {k: v for k, v in (r.get("stages_s") or {}).items() if v}
@@ -259,18 +264,19 @@ def table(data: dict) -> str:
         "the end, so wall times carry their load. Peak MB is the child's max RSS (`os.wait4`).",
         "",
         "| h | vertices | tets | wall s | CPU s | peak MB | min / max dihedral | "
-        "stages s | organize's largest steps s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "stages s | organize's largest steps s | load before / after | commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r.get("status") != "ok":
             why = r.get("reason") or r.get("error") or r.get("status")
-            lines.append(f"| {r['h']:g} | | | | | | not run: {why} | | |")
+            lines.append(f"| {r['h']:g} | | | | | | not run: {why} | | | | |")
             continue
         lines.append(
             f"| {r['h']:g} | {r['n_vertices']} | {r['n_tets']} | {r['wall_s']:.0f} | "
             f"{r['cpu_s']:.0f} | {r['peak_mb']:.0f} | {r['dihedral_min_deg']:.1f} / "
-            f"{r['dihedral_max_deg']:.1f} | {_stage_cell(r)} | {_organize_cell(r)} |"
+            f"{r['dihedral_max_deg']:.1f} | {_stage_cell(r)} | {_organize_cell(r)} | "
+            f"{_load_cell(r)} | {r.get('commit') or meta['commit']} |"
         )
     lines.append("")
 
@@ -307,14 +313,26 @@ def table(data: dict) -> str:
                 f"({'met' if big['peak_mb'] <= TARGET_PEAK_MB else 'NOT met'}, <= 8 GB)"
             )
         else:
-            verdict.append(f"1M tets not reached (largest measured: {big['n_tets']})")
+            msg = f"1M tets not reached (largest measured: {big['n_tets']})"
+            if f is not None:
+                msg += (
+                    f", by the fits ~{t1m / 60:.0f} min "
+                    f"({'met' if t1m <= TARGET_WALL_S else 'NOT met'}, <= 15 min) and "
+                    f"~{m1m:.0f} MB ({'met' if m1m <= TARGET_PEAK_MB else 'NOT met'}, <= 8 GB)"
+                )
+            verdict.append(msg)
+        c = fit.get("cpu_s")
         if f is not None:
+            small = min((r["n_tets"] for r in ok if r["n_tets"] >= fit["from_tets"]), default=0)
             verdict.append(
-                f"time growth n^{f['exponent']:.2f} "
+                f"time growth over {small // 1000}k-{big['n_tets'] // 1000}k tets "
+                f"n^{f['exponent']:.2f} wall, n^{c['exponent']:.2f} CPU "
                 f"({'met' if f['exponent'] <= TARGET_EXPONENT + 0.05 else 'NOT met'}, "
                 "about n^1.2 or better)"
             )
         lines.append("Acceptance (issue 6): " + "; ".join(verdict) + ".")
+    if meta.get("note"):
+        lines += ["", meta["note"]]
     lines += [
         "",
         "Raw figures and every size's stages: `bench/scale.json`.",
@@ -342,6 +360,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=DEFAULT_JSON)
     ap.add_argument("--no-write", action="store_true", help="print, write nothing")
     ap.add_argument("--rewrite", action="store_true", help="rewrite the section from --json")
+    ap.add_argument(
+        "--only",
+        type=float,
+        nargs="+",
+        metavar="H",
+        help="re-measure these sizes of --json's run (rows of other sizes kept)",
+    )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     log = lambda s: print(s, file=sys.stderr, flush=True)
@@ -365,14 +390,23 @@ def main(argv: list[str] | None = None) -> int:
     meta["load_start"] = os.getloadavg()[0]
     rows: list[dict] = []
     stop_reason = None
-    for h in sizes(args.h, args.steps):
+    old = json.loads(args.json.read_text()) if args.only and args.json.exists() else None
+    if old is not None:  # re-measure some sizes of the last run, keep the others
+        rows = old["rows"]
+        meta = {**old["meta"], "remeasured": f"{meta['date']} at {meta['commit']}"}
+        args.h, args.case = old["h0"], old["case"]
+    for h in args.only or sizes(args.h, args.steps):
         ok = [r for r in rows if r.get("status") == "ok"]
-        if ok and ok[-1]["n_tets"] >= args.max_tets:
+        if ok and ok[-1]["n_tets"] >= args.max_tets and not args.only:
             break
+        n_next = ok[-1]["n_tets"] * (ok[-1]["h"] / h) ** 3 if ok else None
         if stop_reason:
+            if n_next and n_next > args.max_tets:
+                break
             rows.append({"status": "skipped", "h": h, "reason": stop_reason})
             continue
-        n_next = ok[-1]["n_tets"] * (ok[-1]["h"] / h) ** 3 if ok else None
+        if args.only:
+            n_next = None  # a re-measurement is not predicted
         pred = predict_wall(rows, n_next, args.fit_from) if n_next else None
         if pred is not None and pred > 60 * args.max_size_min:
             stop_reason = (
@@ -392,9 +426,12 @@ def main(argv: list[str] | None = None) -> int:
         timeout = 60 * args.max_size_min * 1.6
         if end_by is not None:
             timeout = min(timeout, max(60.0, end_by - time.time()))
+        load_before = os.getloadavg()[0]
         r = spawn(args.case, h, args.bench_dir, timeout)
-        r["load_after"] = os.getloadavg()[0]
-        rows.append(r)
+        r.update(load_before=load_before, load_after=os.getloadavg()[0], commit=_commit())
+        r["date"] = f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
+        rows = [x for x in rows if x["h"] != h] + [r]
+        rows.sort(key=lambda x: -x["h"])
         if r.get("status") == "ok":
             log(
                 f"  {r['n_vertices']} vertices, {r['n_tets']} tets, {r['wall_s']:.0f} s wall, "
