@@ -228,6 +228,16 @@ def table(data: dict) -> str:
             f"Median jobs/min: one worker {med['1']:.1f}, two workers {med['2']:.1f}; ratio "
             f"two / one = {s['ratio']:.2f} (acceptance >= {TARGET_RATIO}: {verdict})."
         )
+    loads = [x for r in runs for x in (r["load_before"], r["load_after"])]
+    if loads and min(loads) > meta["cores"]:
+        lines.append(
+            f"The load average stayed above the {meta['cores']} cores in every run "
+            f"({min(loads):.1f}-{max(loads):.1f}): the second worker competed with other "
+            "processes for a core, so this ratio understates an idle machine's and is no verdict "
+            "on the workers."
+        )
+    if data.get("note"):
+        lines.append(data["note"])
     lines += ["", "Raw figures: `bench/throughput.json`.", f"<!-- {SECTION}:end -->"]
     return "\n".join(lines)
 
@@ -258,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--json", type=Path, default=DEFAULT_JSON)
     ap.add_argument("--append", action="store_true", help="add the runs to those in --json")
+    ap.add_argument("--note", default="", help="a sentence added under the table")
     ap.add_argument("--no-write", action="store_true", help="print, write nothing")
     ap.add_argument("--rewrite", action="store_true", help="rewrite the section from --json")
     args = ap.parse_args(argv)
@@ -287,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         "h": args.h,
         "n": args.n,
         "meta": _meta(),
+        "note": args.note,
         "runs": runs,
         "summary": summary,
     }
