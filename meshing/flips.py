@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from meshing._typing import FloatArray, IntArray
-from meshing.delaunay import EDGE_TABLE, FACE_TABLE, face_keys, signed_volumes6
+from meshing.delaunay import EDGE_TABLE, FACE_TABLE, signed_volumes6, tet_neighbors
 from meshing.sculpt import dihedral_extremes
 
 MAX_RING = 7
@@ -36,6 +36,15 @@ class FlipStats:
     rounds: int = 0
     peeled: int = 0
     """boundary slivers removed (:func:`peel_slivers`)"""
+
+
+def _boundary(tets: IntArray, n: int) -> tuple[np.ndarray, set[int]]:
+    """The boundary faces ``(m, 4) bool`` (face f opposite local vertex f) and the keys
+    ``a n + b`` (a < b) of the boundary edges."""
+    onb = tet_neighbors(tets) < 0
+    bt, bl = np.nonzero(onb)
+    be = np.sort(tets[bt[:, None], FACE_TABLE[bl]][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    return onb, set((be[:, 0] * n + be[:, 1]).tolist())
 
 
 def tet_quality(points: FloatArray, tets: IntArray) -> FloatArray:
@@ -144,17 +153,7 @@ def remove_edges(
             break
         stats.rounds += 1
         # edges of the boundary stay: their rings do not close
-        keys = face_keys(tets, n).ravel()
-        order = np.argsort(keys, kind="stable")
-        sk = keys[order]
-        single = np.ones(len(keys), dtype=bool)
-        dup = np.flatnonzero(sk[1:] == sk[:-1])
-        single[order[dup]] = False
-        single[order[dup + 1]] = False
-        t_b, f_b = np.divmod(np.flatnonzero(single), 4)
-        bfaces = tets[t_b[:, None], FACE_TABLE[f_b]]
-        be = np.sort(bfaces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        bkey = set((be[:, 0] * n + be[:, 1]).tolist())
+        _, bkey = _boundary(tets, n)
         # edge -> tets
         e = np.sort(tets[:, EDGE_TABLE], axis=2).reshape(-1, 2)
         ekey = e[:, 0] * n + e[:, 1]
@@ -224,16 +223,10 @@ def peel_slivers(
     cand = np.flatnonzero((qual < floor) & boundary_vertex[tets].all(axis=1))
     if len(cand) == 0:
         return tets
-    keys = face_keys(tets, n)
-    uniq, counts = np.unique(keys.ravel(), return_counts=True)
-    onb = np.isin(keys, uniq[counts == 1])  # (m, 4) boundary faces
+    onb, bedge = _boundary(tets, n)
     cand = cand[onb[cand].sum(axis=1) == 2]
     if len(cand) == 0:
         return tets
-    bt, bl = np.nonzero(onb)
-    bfaces = tets[bt[:, None], FACE_TABLE[bl]]
-    be = np.sort(bfaces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    bedge = set((be[:, 0] * n + be[:, 1]).tolist())
     uses = np.bincount(tets.ravel(), minlength=n)
     alive = np.ones(len(tets), dtype=bool)
     touched = np.zeros(n, dtype=bool)

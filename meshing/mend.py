@@ -23,7 +23,14 @@ from itertools import combinations
 import numpy as np
 
 from meshing._typing import FloatArray, IntArray
-from meshing.delaunay import EDGE_TABLE, FACE_TABLE, face_keys, signed_volumes6
+from meshing.delaunay import (
+    EDGE_TABLE,
+    FACE_TABLE,
+    face_keys,
+    signed_volumes6,
+    tet_neighbors,
+    unique_edges,
+)
 from meshing.flips import tet_quality
 from meshing.quality import boundary_faces, surface_check
 
@@ -78,24 +85,6 @@ def triangle_distance(
     return (np.abs(u) / gn / size(x)).reshape(len(tri), 7).max(axis=1)
 
 
-def face_adjacency(tets: IntArray, n_points: int) -> IntArray:
-    """The tet across each face.
-
-    tets : (m, 4) int
-    returns : (m, 4) int64, the tet sharing face f (opposite local vertex f), -1 on the hull
-    """
-    m = len(tets)
-    keys = face_keys(tets, n_points).ravel()
-    order = np.argsort(keys, kind="stable")
-    sk = keys[order]
-    pair = np.flatnonzero(sk[1:] == sk[:-1])
-    nb = np.full(4 * m, -1, dtype=np.int64)
-    a, b = order[pair], order[pair + 1]
-    nb[a] = b // 4
-    nb[b] = a // 4
-    return nb.reshape(m, 4)
-
-
 def _row_view(rows: IntArray) -> np.ndarray:
     s = np.ascontiguousarray(np.sort(rows, axis=1))
     return s.view(np.dtype((np.void, s.dtype.itemsize * s.shape[1]))).ravel()
@@ -119,6 +108,7 @@ def mend_boundary(
     max_rounds: int = 8,
     max_candidates: int = 200,
     stats: MendStats | None = None,
+    neighbors: IntArray | None = None,
 ) -> IntArray:
     """Toggle single tets of the Delaunay set where the kept boundary misses the surface.
 
@@ -128,6 +118,8 @@ def mend_boundary(
     f : implicit function with ``eval(x) -> (u, grad u)``
     size : callable, the local target ``M f(x)``; distances are measured in its units
     tol : faces farther than ``tol * M f`` from ``u = 0`` are mended
+    neighbors : (m, 4) int, the face adjacency of ``tets_all`` (``delaunay(...,
+                neighbors=True)``; computed when not given)
     min_dihedral : tets with a dihedral angle below it or above 180 minus it are never added
     returns : (k', 4) int, the mended tets (``kept`` itself when nothing changed)
     """
@@ -135,7 +127,7 @@ def mend_boundary(
     n, m = len(points), len(tets_all)
     if m == 0 or len(kept) == 0:
         return kept
-    nb = face_adjacency(tets_all, n)
+    nb = tet_neighbors(tets_all) if neighbors is None else neighbors
     inmesh = np.isin(_row_view(tets_all), _row_view(kept))
     fkeys = face_keys(tets_all, n)  # (m, 4)
     cache: dict[int, float] = {}
@@ -377,8 +369,7 @@ def collapse_pinned_edges(
     if not ok0:
         return points, tets, np.arange(n)
     for _ in range(max_rounds):
-        e = np.sort(tets[:, EDGE_TABLE].reshape(-1, 2), axis=1)
-        e = np.unique(e, axis=0)
+        e, _ = unique_edges(tets, n, inverse=False)
         a, b = e[:, 0], e[:, 1]
         length = np.linalg.norm(points[a] - points[b], axis=1)
         short = (

@@ -1012,7 +1012,9 @@ class OptimizeResult:
     stats: dict[str, Any]
     kind: np.ndarray | None = None
     tets: np.ndarray | None = None
-    """The tets over ``points``: the input's unless edges were collapsed."""
+    """The tets over ``points``: the input's unless the connectivity was improved."""
+    faces: np.ndarray | None = None
+    """Their outward boundary faces."""
     kept: np.ndarray | None = None
     """(n',) the input index of each point."""
 
@@ -1542,7 +1544,9 @@ def optimize_mesh(
         "hessians_computed": cache.computed,
         "history": history,
     }
-    return OptimizeResult(points=Z, stats=stats, kind=cons.kind.copy(), tets=tets, kept=kept)
+    return OptimizeResult(
+        points=Z, stats=stats, kind=cons.kind.copy(), tets=tets, faces=faces, kept=kept
+    )
 
 
 def _finite(x: float) -> float | None:

@@ -430,14 +430,16 @@ def organize(
         uv, gv = f.eval(P)
         sv = size(P)
         t0 = time.perf_counter()
-        T_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3)
+        T_all, N_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3, neighbors=True)
         timings["delaunay"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats)
+        T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats, N_all)
         timings["sculpt"] += time.perf_counter() - t0
         if params.mend_tol > 0:
             t0 = time.perf_counter()
-            T = mend_boundary(P, T_all, T, f, size, tol=params.mend_tol, stats=mstats)
+            T = mend_boundary(
+                P, T_all, T, f, size, tol=params.mend_tol, stats=mstats, neighbors=N_all
+            )
             timings["mend"] += time.perf_counter() - t0
         isb = boundary_face_mask(T, len(P))
         faces, _ = oriented_boundary_faces(T, isb)

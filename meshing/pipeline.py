@@ -151,12 +151,8 @@ def _optimize(f, sizing, points, tets, faces, h, boundary, emit, cancel):
     res = optimize_mesh(
         points, tets, f, sizing, boundary=boundary, faces=faces, progress=on_iter, cancel=cancel
     )
-    new_tets, new_faces = res.tets, faces
-    if res.tets.shape != tets.shape or not np.array_equal(res.tets, tets):
-        # collapses, edge removals or peels: the boundary faces of the new tets
-        from meshing.quality import boundary_faces
-
-        new_faces = boundary_faces(new_tets)[0]
+    # collapses, edge removals and peels change the tets and their boundary faces
+    new_tets, new_faces = res.tets, res.faces
     after = _fidelity(f, res.points, new_tets, new_faces, h)
     st = res.stats
     problems = []

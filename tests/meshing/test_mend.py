@@ -3,13 +3,12 @@
 import numpy as np
 
 from meshing.compile import compile_domain
-from meshing.delaunay import delaunay, face_keys, signed_volumes6
+from meshing.delaunay import delaunay, signed_volumes6
 from meshing.mend import (
     CollapseStats,
     MendStats,
     _link_condition,
     collapse_pinned_edges,
-    face_adjacency,
     mend_boundary,
 )
 from meshing.quality import boundary_faces, surface_check
@@ -61,18 +60,6 @@ def sorted_rows(t):
 def closed_manifold(tets, n):
     chk = surface_check(boundary_faces(tets)[0], n)
     return chk["closed"] and chk["manifold"], chk["euler"]
-
-
-def test_face_adjacency_matches_shared_faces():
-    p = np.random.default_rng(0).random((300, 3))
-    t = delaunay(p)
-    nb = face_adjacency(t, len(p))
-    keys = face_keys(t, len(p))
-    for i in range(len(t)):
-        for lf in range(4):
-            others = np.flatnonzero((keys == keys[i, lf]).any(axis=1))
-            others = others[others != i]
-            assert nb[i, lf] == (others[0] if len(others) else -1)
 
 
 def test_a_notch_at_a_convex_edge_is_filled():
