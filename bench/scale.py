@@ -390,6 +390,21 @@ def main(argv: list[str] | None = None) -> int:
     meta["load_start"] = os.getloadavg()[0]
     rows: list[dict] = []
     stop_reason = None
+
+    def snapshot() -> dict:
+        meta["load_end"] = os.getloadavg()[0]
+        return {
+            "case": args.case,
+            "h0": args.h,
+            "meta": meta,
+            "rows": rows,
+            "fit": fits(rows, args.fit_from),
+        }
+
+    def save(data: dict) -> None:
+        args.json.write_text(json.dumps(data, indent=1, default=float))
+        write_section(args.out, SECTION, table(data))
+
     old = json.loads(args.json.read_text()) if args.only and args.json.exists() else None
     if old is not None:  # re-measure some sizes of the last run, keep the others
         rows = old["rows"]
@@ -441,28 +456,11 @@ def main(argv: list[str] | None = None) -> int:
             log(f"  {r['status']}: {r.get('error', '')}")
             stop_reason = f"the size before ended with {r['status']}"
         if not args.no_write:  # keep what we have after every size
-            meta["load_end"] = os.getloadavg()[0]
-            data = {
-                "case": args.case,
-                "h0": args.h,
-                "meta": meta,
-                "rows": rows,
-                "fit": fits(rows, args.fit_from),
-            }
-            args.json.write_text(json.dumps(data, indent=1, default=float))
-            write_section(args.out, SECTION, table(data))
-    meta["load_end"] = os.getloadavg()[0]
-    data = {
-        "case": args.case,
-        "h0": args.h,
-        "meta": meta,
-        "rows": rows,
-        "fit": fits(rows, args.fit_from),
-    }
+            save(snapshot())
+    data = snapshot()
     print(table(data))
     if not args.no_write:
-        args.json.write_text(json.dumps(data, indent=1, default=float))
-        write_section(args.out, SECTION, table(data))
+        save(data)
         log(f"wrote {args.out} and {args.json}")
     return 0
 
