@@ -2,24 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.bench_helpers import load_bench
 
 
 @pytest.fixture(scope="module")
 def compare():
-    return _load("compare")
+    return load_bench("compare")
 
 
 def _row(tool: str, n: int, wall: float, **kw) -> dict:
@@ -90,7 +80,7 @@ def test_sections_kept_by_both_writers(compare, tmp_path):
     text = out.read_text()
     assert "\nB\n" in text and "\nA\n" not in text and "load table" in text and "\nD\n" in text
     # bench/run.py rewrites the file and keeps every marked section
-    _load("run").write_results([], out)
+    load_bench("run").write_results([], out)
     text = out.read_text()
     assert "<!-- compare:start -->\nB\n<!-- compare:end -->" in text
     assert "<!-- compare-delaunay:start -->\nD\n<!-- compare-delaunay:end -->" in text

@@ -3,25 +3,16 @@ summary (synthetic figures: no mesher runs, no service)."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.bench_helpers import load_bench
 
 
 @pytest.fixture(scope="module")
 def scale():
-    return _load("scale")
+    return load_bench("scale")
 
 
 def _row(h: float, n: int, wall: float, peak: float) -> dict:
@@ -88,7 +79,7 @@ def test_table_names_skipped_sizes_and_dominant_stage(scale):
 
 
 def test_throughput_ratio_of_medians():
-    tp = _load("throughput")
+    tp = load_bench("throughput")
     assert tp.jobs_per_min(20, 100.0, 160.0) == pytest.approx(20.0)
     runs = [{"workers": 1, "jobs_per_min": v} for v in (10.0, 12.0, 11.0)]
     runs += [{"workers": 2, "jobs_per_min": v} for v in (19.0, 20.0)]
