@@ -460,6 +460,14 @@ them without a 30 degree mesh crease; held as face vertices they slid off the ri
 referee's sharp-edge recovery dropped. On the benchmark cases no vertex away from a crease
 has its second piece closer than 0.05 M f."""
 
+CHAIN_REL = 0.25
+"""A vertex on a sharp mesh edge whose second piece is within this many ``M f`` (but not within
+``CREASE_REL``) is still put on the true edge when at least two of its sharp-edge neighbours are
+edge vertices of the same two pieces: it lies on a chain of the crease, and held as a face vertex
+it slides off and takes the chain's two edges away from the crease (D7's bolt-hole rims: a rim
+vertex 0.108 M f from the edge between two edge vertices slid 0.14 h off it, and seven of the
+referee's rim points with it)."""
+
 CORNER_REL = 0.5
 """The boundary vertex nearest to a true corner (three pieces with independent normals) is put
 on it when it lies on a sharp mesh edge within this many ``M f`` of the corner; otherwise
@@ -700,6 +708,52 @@ def _collapsed(vol6: FloatArray, vol0: FloatArray) -> np.ndarray:
     return (vol6 <= SNAP_KEEP_VOLUME * vol0) & (vol0 > 0)
 
 
+def _crease_chains(
+    points: FloatArray,
+    faces: np.ndarray,
+    bverts: np.ndarray,
+    count: np.ndarray,
+    leaves: np.ndarray,
+    gaps: FloatArray,
+    size: FloatArray,
+) -> np.ndarray:
+    """Promote face vertices lying on a chain of the crease to edge vertices (:data:`CHAIN_REL`).
+
+    points : (n, 3); faces : (k, 3); bverts : (b,) boundary vertex ids; count : (b,) pieces
+    held per boundary vertex; leaves, gaps : (b, 3) of :func:`_distinct_pieces` (closest
+    first); size : (b,) local ``M f``
+    returns : the new count (b,) (a copy)
+    """
+    from meshing.quality import sharp_edges
+
+    count = count.copy()
+    if len(faces) == 0 or bverts.size == 0:
+        return count
+    pos = np.full(points.shape[0], -1, dtype=np.int64)
+    pos[bverts] = np.arange(bverts.size)
+    e = pos[sharp_edges(points, faces, SHARP_ANGLE)]
+    e = e[(e >= 0).all(axis=1)]
+    i = np.concatenate([e[:, 0], e[:, 1]])
+    j = np.concatenate([e[:, 1], e[:, 0]])
+    pair_i = np.sort(leaves[i, :2], axis=1)
+    pair_j = np.sort(leaves[j, :2], axis=1)
+    ok = (
+        (count[i] == 1)
+        & (count[j] == 2)
+        & (gaps[i, 1] <= CHAIN_REL * size[i])
+        & (pair_i == pair_j).all(axis=1)
+        & (pair_i[:, 0] >= 0)
+    )
+    support = np.bincount(i[ok], minlength=bverts.size)
+    count[support >= 2] = 2
+    return count
+
+
+SNAP_ROUNDS = 16
+"""Rounds of snapping and demotion in :func:`classify_boundary` (one culprit per flipped tet and
+round, each demoted one rank)."""
+
+
 def classify_boundary(
     f,
     points: FloatArray,
@@ -720,7 +774,8 @@ def classify_boundary(
     With ``boundary="fixed"`` every boundary vertex is fixed (Dirichlet).
 
     points : (n, 3); tets : (m, 4); faces : (k, 3) outward; bmask : (n,) bool; size : (n,) M f
-    returns : snapped points (n, 3), Constraints, info dict (counts, snapped, demoted)
+    returns : snapped points (n, 3), Constraints, info dict (counts, snapped, demoted) and the
+    true corners it put a vertex on (:class:`Corners`)
     """
     n = points.shape[0]
     kind = np.zeros(n, dtype=np.int64)
@@ -730,9 +785,10 @@ def classify_boundary(
     bverts = np.flatnonzero(bmask)
     points = points.copy()
     info = {"snapped": 0, "demoted": 0, "max_snap_rel": 0.0}
+    corners = Corners(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32), np.zeros((0, 3, 3)))
     if boundary == "fixed" or bverts.size == 0:
         kind[bverts] = FIXED
-        return points, Constraints(kind, nref, leaf, nrm), info
+        return points, Constraints(kind, nref, leaf, nrm), info, corners
 
     sb = size[bverts]
     ev = f.eval_active(points[bverts], CORNER_REL * float(sb.max()))
@@ -741,6 +797,7 @@ def classify_boundary(
     loose = np.count_nonzero(gaps <= CREASE_REL * sb[:, None], axis=1)
     sharp = _sharp_vertices(points, faces, n)[bverts]
     count = np.clip(np.where(sharp, loose, strict), 1, 3)
+    count = _crease_chains(points, faces, bverts, count, ll, gaps, sb)
     vol3 = np.abs(np.einsum("pi,pi->p", np.cross(ln[:, 0], ln[:, 1]), ln[:, 2]))
     # corners: only the vertex nearest to each true corner (within CORNER_REL) goes there
     corner_like = (count == 3) | (sharp & (count == 2) & np.isfinite(gaps[:, 2]))
@@ -754,10 +811,15 @@ def classify_boundary(
         dist = np.linalg.norm(xc - points[bverts[cand]], axis=1) / sb[cand]
         keep = ok & (dist <= CORNER_REL)
         taken: list[FloatArray] = []
+        first: list[int] = []
         for j in np.flatnonzero(keep)[np.argsort(dist[keep])]:
             if all(np.linalg.norm(xc[j] - c) > CREASE_REL * sb[cand[j]] for c in taken):
                 taken.append(xc[j])
+                first.append(j)
                 count[cand[j]] = 3
+        if first:
+            sel = np.asarray(first)
+            corners = Corners(xc[sel], ll[cand[sel]], ln[cand[sel]])
     nref[bverts] = count
     leaf[bverts] = np.where(np.arange(3)[None, :] < count[:, None], ll, -1)
     nrm[bverts] = ln
@@ -766,7 +828,7 @@ def classify_boundary(
     vol0 = _signed_volumes6(points, tets)
     todo = bverts.copy()
     delta = _SEARCH_REL * float(sb.max())
-    for _ in range(8):
+    for _ in range(SNAP_ROUNDS):
         if todo.size == 0:
             break
         held = todo[nref[todo] > 0]
@@ -779,12 +841,18 @@ def classify_boundary(
             points[held[ok]] = x[ok]
             nrm[held[ok]] = nn[ok]
             bad = held[~ok]
-        # every snapped vertex of a tet that flipped or collapsed is a culprit, whichever round
-        # moved it
-        flipped = _collapsed(_signed_volumes6(points, tets), vol0)
-        moved = np.any(points != x0, axis=1)
-        culprits = np.unique(tets[flipped].ravel())
-        todo = np.union1d(bad, culprits[moved[culprits]])
+        # the culprit of a tet that flipped or collapsed is its vertex that the snap moved the
+        # farthest, whichever round moved it (demoting all its moved vertices took crease
+        # vertices 0.0005 M f from their edge off it, next to one that moved 0.3 M f: D6)
+        flipped = np.flatnonzero(_collapsed(_signed_volumes6(points, tets), vol0))
+        todo = bad
+        if flipped.size:
+            tf = tets[flipped]
+            dist = np.linalg.norm(points[tf] - x0[tf], axis=2) / size[tf]
+            worst = np.argmax(dist, axis=1)
+            rows = np.arange(tf.shape[0])
+            culprits = tf[rows, worst][dist[rows, worst] > 0]
+            todo = np.union1d(bad, culprits)
         todo = todo[nref[todo] > 0]
         nref[todo] -= 1
         info["demoted"] += int(todo.size)
@@ -807,7 +875,185 @@ def classify_boundary(
     move = np.linalg.norm(points - x0, axis=1) / size
     info["snapped"] = int(np.count_nonzero(move > 0))
     info["max_snap_rel"] = float(move.max(initial=0.0))
-    return points, Constraints(kind, nref, leaf, nrm), info
+    return points, Constraints(kind, nref, leaf, nrm), info, corners
+
+
+@dataclass
+class Corners:
+    """The true corners :func:`classify_boundary` put a vertex on.
+
+    x : (c, 3) the corner points; leaf : (c, 3) int32 their three pieces; nrm : (c, 3, 3) the
+    pieces' unit normals (rows)
+    """
+
+    x: FloatArray
+    leaf: np.ndarray
+    nrm: FloatArray
+
+
+RESTORE_REL = 0.03
+"""How near (times ``M f``) a crease vertex must be to a corner that lost its vertex to be put
+on it by :func:`restore_corners`: as near as the twins whose snap demoted the corner vertex
+(0.012-0.02 M f on D6). Farther moves disturb the optimization around them: with 0.1 M f, four
+corners were restored on D6 and its smallest dihedral angle fell from 12 to 9.6 degrees."""
+
+
+def restore_corners(
+    points: FloatArray, tets: np.ndarray, cons: Constraints, corners: Corners, size: FloatArray
+) -> tuple[FloatArray, Constraints, int]:
+    """Put a vertex back on every true corner that has lost its corner vertex.
+
+    A snap that inverts a tet demotes the corner vertex when a twin of it sits a few hundredths
+    of ``h`` away on one of the corner's creases (D6: 0.024 h); the collapse that removes the
+    twin then leaves the corner without a vertex, and the crease chains cut across it (D6: 17
+    of the referee's edge points lost at four corners). The crease vertex nearest to such a
+    corner is moved onto it and held there when it is within ``RESTORE_REL M f`` of it, unless
+    that move would invert a tet.
+
+    points : (n, 3); tets : (m, 4); cons : Constraints (n); corners : from classify_boundary;
+    size : (n,) local ``M f``
+    returns : points (n, 3), Constraints, the number of corners restored
+    """
+    from scipy.spatial import cKDTree
+
+    held = np.flatnonzero(cons.nref >= 2)
+    if corners.x.shape[0] == 0 or held.size == 0:
+        return points, cons, 0
+    points = points.copy()
+    cons = cons.subset(np.arange(points.shape[0]))
+    dist, near = cKDTree(points[held]).query(corners.x, k=1)
+    flat = tets.ravel()
+    by_vertex = np.argsort(flat, kind="stable")
+    start = np.searchsorted(flat[by_vertex], np.arange(points.shape[0] + 1))
+    done = 0
+    for c in np.argsort(dist, kind="stable"):
+        v = int(held[near[c]])
+        if dist[c] > RESTORE_REL * size[v] or cons.nref[v] == 3:
+            continue  # the corner has its vertex, or none is near enough to go there
+        star = by_vertex[start[v] : start[v + 1]] // 4
+        old = points[v].copy()
+        points[v] = corners.x[c]
+        if (_signed_volumes6(points, tets[star]) <= 0).any():
+            points[v] = old
+            continue
+        cons.kind[v], cons.nref[v] = FIXED, 3
+        cons.leaf[v], cons.nrm[v] = corners.leaf[c], corners.nrm[c]
+        done += 1
+    return points, cons, done
+
+
+CHORD_REL = 0.08
+"""A boundary edge between two vertices held on the same true edge (a corner counts for each of
+its edges) is split at the crease point nearest its midpoint when that point is farther than
+this many ``M f`` from the midpoint (the tolerance of the boundary mending,
+:data:`meshing.organize.OrganizeParams.mend_tol`). On a tight circle the chord's sagitta
+``L^2 / 8R`` exceeds it: on D7's bolt-hole rims (R = 1.7 h) an edge of 1.18 h misses the rim
+by 0.104 h at its midpoint, once its ends sit exactly on the rim."""
+
+
+def split_crease_chords(
+    points: FloatArray,
+    tets: np.ndarray,
+    faces: np.ndarray,
+    cons: Constraints,
+    f,
+    size: FloatArray,
+    delta: float,
+    tol: float = CHORD_REL,
+    passes: int = 2,
+) -> tuple[FloatArray, np.ndarray, Constraints, FloatArray, FloatArray, int]:
+    """Split the crease chords that miss their crease by more than ``tol * M f``
+    (:data:`CHORD_REL`).
+
+    The new vertex is the crease point found from the midpoint by :func:`project_to_pieces` on
+    the two pieces of the chord; it becomes an edge vertex of those pieces. Every tet around
+    the chord is cut in two through it (``b -> q`` and ``a -> q``). A chord is split only when
+    that point lies in the middle half of it, no farther from the midpoint than a quarter of
+    its length (the ends are on one branch of the crease), when every new tet keeps at least
+    1 % of its parent's volume, and when none of its tets was cut by another chord in the same
+    pass, the farthest chords first.
+
+    points : (n, 3); tets : (m, 4) positively oriented; faces : (k, 3) outward boundary faces;
+    cons : Constraints of the n vertices; size : (n,) local ``M f``; delta : active-set width
+    returns : points (n', 3), tets (m', 4), Constraints (n'), size (n'), the new points'
+    positions (n' - n, 3), the number of chords split
+    """
+    n0 = points.shape[0]
+    split = 0
+    for _ in range(passes):
+        if len(faces) == 0:
+            break
+        e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        e = np.unique(e, axis=0)
+        a, b = e[:, 0], e[:, 1]
+        ref = np.where(cons.kind[a] == EDGE, a, b)
+        oth = np.where(cons.kind[a] == EDGE, b, a)
+        pair = cons.leaf[ref, :2]
+        held = np.where(np.arange(3)[None, :] < cons.nref[oth][:, None], cons.leaf[oth], -2)
+        same = (held[:, :, None] == pair[:, None, :]).any(axis=1).all(axis=1)
+        cand = np.flatnonzero((cons.kind[ref] == EDGE) & (cons.nref[oth] >= 2) & same)
+        if cand.size == 0:
+            break
+        a, b, ref = a[cand], b[cand], ref[cand]
+        mid = 0.5 * (points[a] + points[b])
+        sz = 0.5 * (size[a] + size[b])
+        x, ok, nn = project_to_pieces(f, mid, cons.leaf[ref], cons.nrm[ref], cons.nref[ref],
+                                      sz, delta)  # fmt: skip
+        d = points[b] - points[a]
+        length2 = np.einsum("ij,ij->i", d, d)
+        t = np.einsum("ij,ij->i", x - points[a], d) / length2
+        dev = np.linalg.norm(x - mid, axis=1)
+        good = ok & (dev > tol * sz) & (dev <= 0.25 * np.sqrt(length2))
+        good &= (t >= 0.25) & (t <= 0.75)
+        order = np.flatnonzero(good)[np.argsort(-dev[good], kind="stable")]
+        if order.size == 0:
+            break
+        # vertex -> tets (CSR) to find the ring of each chord
+        flat = tets.ravel()
+        by_vertex = np.argsort(flat, kind="stable")
+        start = np.searchsorted(flat[by_vertex], np.arange(points.shape[0] + 1))
+        used = np.zeros(tets.shape[0], dtype=bool)
+        drop: list[np.ndarray] = []
+        new_tets: list[np.ndarray] = []
+        new_x: list[FloatArray] = []
+        new_of: list[int] = []
+        n = points.shape[0]
+        for c in order:
+            ta = by_vertex[start[a[c]] : start[a[c] + 1]] // 4
+            tb = by_vertex[start[b[c]] : start[b[c] + 1]] // 4
+            ring = np.intersect1d(ta, tb)
+            if ring.size == 0 or used[ring].any():
+                continue
+            q = n + len(new_x)
+            t1, t2 = tets[ring].copy(), tets[ring].copy()
+            t1[t1 == b[c]] = q
+            t2[t2 == a[c]] = q
+            X = np.concatenate([points, np.asarray(new_x).reshape(-1, 3), x[c][None]])
+            v_old = _signed_volumes6(points, tets[ring])
+            v1, v2 = _signed_volumes6(X, t1), _signed_volumes6(X, t2)
+            if (np.minimum(v1, v2) <= 0.01 * v_old).any():
+                continue
+            used[ring] = True
+            drop.append(ring)
+            new_tets.extend([t1, t2])
+            new_x.append(x[c])
+            new_of.append(c)
+        if not new_x:
+            break
+        k = len(new_x)
+        src = ref[np.asarray(new_of)]
+        points = np.concatenate([points, np.asarray(new_x)])
+        tets = np.concatenate([np.delete(tets, np.concatenate(drop), axis=0), *new_tets])
+        cons = Constraints(
+            np.concatenate([cons.kind, np.full(k, EDGE, dtype=cons.kind.dtype)]),
+            np.concatenate([cons.nref, np.full(k, 2, dtype=cons.nref.dtype)]),
+            np.concatenate([cons.leaf, np.where(np.arange(3) < 2, cons.leaf[src], -1)]),
+            np.concatenate([cons.nrm, nn[np.asarray(new_of)]]),
+        )
+        size = np.concatenate([size, sz[np.asarray(new_of)]])
+        faces, _ = boundary_vertices(tets, None, points.shape[0])
+        split += k
+    return points, tets, cons, size, points[n0:], split
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1003,7 +1249,7 @@ BOUNDARY = ("slip", "fixed")
 class OptimizeResult:
     """The optimized points, their tets, JSON-ready statistics and how each vertex was allowed
     to move. Points and tets are the input's (in the same order) unless pinned short edges were
-    collapsed; ``kept`` maps them back.
+    collapsed or crease chords split; ``kept`` maps them back.
 
     points : (n', 3) float; kind : (n',) int, INTERIOR / FACE / EDGE / FIXED; stats : dict
     """
@@ -1016,7 +1262,7 @@ class OptimizeResult:
     faces: np.ndarray | None = None
     """Their outward boundary faces."""
     kept: np.ndarray | None = None
-    """(n',) the input index of each point."""
+    """(n',) the input index of each point (-1: a point added on a crease chord)."""
 
 
 def _sizes(sizing, x: FloatArray) -> FloatArray:
@@ -1371,12 +1617,16 @@ def optimize_mesh(
     size_v = F_SCALE * _sizes(sizing, Z)
     dmin_before, dmax_before = _dihedral_extremes(Z, tets)
     inverted_before = int(np.count_nonzero(_signed_volumes6(Z, tets) <= 0))
-    Z, cons, snap = classify_boundary(f, Z, tets, faces, bmask, size_v, boundary)
+    Z, cons, snap, corners = classify_boundary(f, Z, tets, faces, bmask, size_v, boundary)
     kept = np.arange(n)
     collapsed = CollapseStats()
     # on a valid mesh only: a tangled one is untangled first, connectivity as given
     collapse = collapse and inverted_before == 0
+    restored = 0
     if collapse and boundary == "slip" and len(faces):
+        # corners first, so that the collapse takes their twins into them (and again after it,
+        # for the corners whose move a twin blocked)
+        Z, cons, restored = restore_corners(Z, tets, cons, corners, size_v)
         Z, tets, kept = collapse_pinned_edges(
             Z, tets, cons.nref, f, lambda x: F_SCALE * _sizes(sizing, x), stats=collapsed
         )
@@ -1384,6 +1634,19 @@ def optimize_mesh(
             cons = cons.subset(kept)
             points_in, size_v = points_in[kept], size_v[kept]
             faces, bmask = boundary_vertices(tets, None, len(kept))
+            n, m = Z.shape[0], tets.shape[0]
+    chords = 0
+    if collapse and boundary == "slip" and len(faces):
+        Z, cons, again = restore_corners(Z, tets, cons, corners, size_v)
+        restored += again
+        delta = _SEARCH_REL * float(size_v[bmask].max(initial=size_v.max(initial=1.0)))
+        Z, tets, cons, size_v, x_new, chords = split_crease_chords(
+            Z, tets, faces, cons, f, size_v, delta
+        )
+        if chords:
+            points_in = np.concatenate([points_in, x_new])
+            kept = np.concatenate([kept, np.full(chords, -1, dtype=kept.dtype)])
+            faces, bmask = boundary_vertices(tets, None, Z.shape[0])
             n, m = Z.shape[0], tets.shape[0]
     flipped = FlipStats()
     if collapse:
@@ -1539,6 +1802,8 @@ def optimize_mesh(
         "vertices": cons.counts(),
         "snapping": snap,
         "collapsed": dataclasses.asdict(collapsed),
+        "chords_split": int(chords),
+        "corners_restored": int(restored),
         "edges_removed": dataclasses.asdict(flipped),
         "reduced_dof": system.ndof,
         "hessians_computed": cache.computed,

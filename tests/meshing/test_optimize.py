@@ -303,7 +303,7 @@ def test_slip_keeps_vertices_on_their_surface_edge_and_corner(d2, d2_slip):
     size = opt.F_SCALE * h * np.ones(len(Z))
     mask = np.zeros(len(Z), dtype=bool)
     mask[b] = True
-    snapped, cons, _ = opt.classify_boundary(
+    snapped, cons, _, _ = opt.classify_boundary(
         f, result.points, result.tets, result.faces, mask, size
     )
     np.testing.assert_array_equal(cons.kind, kind)
@@ -433,3 +433,151 @@ def test_pipeline_optimizes_by_default_and_reports_before_after():
     assert all(0.85 <= e.fraction <= 0.95 for e in opt_events)
     fractions = [e.fraction for e in events]
     assert fractions == sorted(fractions)
+
+
+# ---------------------------------------------------------------------------------------------
+# crease chains, chord splits and corners (the referee's sharp-edge recovery after optimizing)
+
+CYLINDER = {"type": "cylinder", "center": [0, 0, 0], "axis": [0, 0, 1], "radius": 0.3,
+            "height": 0.6}  # fmt: skip
+H_CYL = 0.12
+
+
+@pytest.fixture(scope="module")
+def cylinder():
+    """A self-organized cylinder (two circular creases of radius 2.5 h), classified."""
+    job = {"version": 1, "domain": CYLINDER, "sizing": {"h": H_CYL}, "options": {"optimize": False}}
+    result = generate(job)
+    f = compile_domain(result.job.domain)
+    size = opt.F_SCALE * H_CYL * np.ones(len(result.points))
+    mask = np.zeros(len(result.points), dtype=bool)
+    mask[result.faces.ravel()] = True
+    Z, cons, _, corners = opt.classify_boundary(
+        f, result.points, result.tets, result.faces, mask, size
+    )
+    return result, f, Z, cons, size
+
+
+def _rim_chords(Z, faces, cons):
+    """Boundary edges between two edge vertices, their midpoints' distance to the rim (z = +-0.3,
+    r = 0.3) and the edges."""
+    e = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    e = e[(cons.kind[e] == opt.EDGE).all(axis=1)]
+    mid = Z[e].mean(axis=1)
+    r = np.hypot(mid[:, 0], mid[:, 1])
+    return np.hypot(r - 0.3, np.abs(mid[:, 2]) - 0.3), e
+
+
+def test_chords_that_miss_their_crease_are_split_onto_it(cylinder):
+    result, f, Z, cons, size = cylinder
+    from meshing.quality import boundary_faces, surface_check
+
+    dev0, e0 = _rim_chords(Z, result.faces, cons)
+    assert len(e0) > 20
+    tol = 0.02  # below the sagitta of most rim chords (about 0.04 M f at this h)
+    delta = 0.5 * float(size.max())
+    Z2, tets2, cons2, size2, x_new, k = opt.split_crease_chords(
+        Z, result.tets, result.faces, cons, f, size, delta, tol=tol
+    )
+    n = len(Z)
+    assert k == len(x_new) == len(Z2) - n >= 10 and len(cons2.kind) == len(size2) == len(Z2)
+    np.testing.assert_array_equal(Z2[n:], x_new)
+    # the new points are edge vertices exactly on the rim (both pieces: wall and cap)
+    r = np.hypot(x_new[:, 0], x_new[:, 1])
+    assert np.abs(r - 0.3).max() < 1e-3 * H_CYL and np.abs(np.abs(x_new[:, 2]) - 0.3).max() < 1e-3
+    assert np.all(cons2.kind[n:] == opt.EDGE) and np.all(cons2.nref[n:] == 2)
+    # each split chord became two tets per tet around it; all positive, the surface still closed
+    assert len(tets2) > len(result.tets)
+    assert (tet_volumes(Z2, tets2) > 0).all()
+    faces2 = boundary_faces(tets2)[0]
+    sc = surface_check(faces2, len(Z2))
+    assert sc["closed"] and sc["manifold"] and sc["euler"] == 2
+    # the rim is followed better: the worst chord misses it by less, and the volume came closer
+    dev2, _ = _rim_chords(Z2, faces2, cons2)
+    assert dev2.max() < dev0.max()
+    exact = np.pi * 0.3**2 * 0.6
+    assert abs(tet_volumes(Z2, tets2).sum() - exact) < abs(
+        tet_volumes(Z, result.tets).sum() - exact
+    )
+    # with the default tolerance (0.08 M f) no chord of this mesh is split: they all lie closer
+    _, _, _, _, _, k0 = opt.split_crease_chords(Z, result.tets, result.faces, cons, f, size, delta)
+    assert k0 == 0 and dev0.max() < opt.CHORD_REL * opt.F_SCALE * H_CYL
+
+
+def test_a_vertex_on_a_crease_chain_is_held_on_the_crease(d2):
+    """A crease vertex pushed off its edge by more than CREASE_REL (along its face) stays an edge
+    vertex when its two sharp-edge neighbours are edge vertices of the same two pieces."""
+    result, f, _ = d2
+    h = H_COARSE
+    size = opt.F_SCALE * h * np.ones(len(result.points))
+    mask = np.zeros(len(result.points), dtype=bool)
+    mask[result.faces.ravel()] = True
+    P, cons, _, _ = opt.classify_boundary(f, result.points, result.tets, result.faces, mask, size)
+    from meshing.quality import sharp_edges
+
+    se = sharp_edges(P, result.faces, opt.SHARP_ANGLE)
+    # an edge vertex of a crease x = +-1, y = +-1 of the cube (away from the ball and the
+    # corners) between two edge vertices
+    on = _d2_constraints(P, 1e-3 * h)
+    nbrs = {v: set() for v in range(len(P))}
+    for a, b in se:
+        nbrs[a].add(b)
+        nbrs[b].add(a)
+    cand = [
+        v
+        for v in np.flatnonzero((cons.kind == opt.EDGE) & on[:, 0] & on[:, 1] & ~on[:, 3])
+        if len(nbrs[v]) == 2 and all(cons.kind[w] == opt.EDGE for w in nbrs[v])
+        and abs(P[v, 2]) < 0.7
+    ]  # fmt: skip
+    assert cand
+    v = cand[0]
+    sx, sy = np.sign(P[v, 0]), np.sign(P[v, 1])
+    # push it off the crease along the face x = sx by 0.15 M f
+    P = P.copy()
+    P[v, 1] -= sy * 0.15 * size[v]
+    X, cons2, _, _ = opt.classify_boundary(f, P, result.tets, result.faces, mask, size)
+    assert cons2.kind[v] == opt.EDGE
+    assert abs(X[v, 0] - sx) < 1e-3 * h and abs(X[v, 1] - sy) < 1e-3 * h
+    # without the chain rule the 0.15 M f gap (over CREASE_REL) leaves it a face vertex
+    saved = opt.CHAIN_REL
+    try:
+        opt.CHAIN_REL = 0.0
+        _, cons3, _, _ = opt.classify_boundary(f, P, result.tets, result.faces, mask, size)
+    finally:
+        opt.CHAIN_REL = saved
+    assert cons3.kind[v] == opt.FACE
+
+
+def test_a_corner_that_lost_its_vertex_gets_the_nearest_crease_vertex_back(d2):
+    """restore_corners puts a demoted corner vertex 0.02 M f along its crease back on the corner,
+    and leaves one 0.2 M f away (over RESTORE_REL) where it is."""
+    result, f, _ = d2
+    h = H_COARSE
+    P = result.points
+    size = opt.F_SCALE * h * np.ones(len(P))
+    mask = np.zeros(len(P), dtype=bool)
+    mask[result.faces.ravel()] = True
+    Z, cons, _, corners = opt.classify_boundary(f, P, result.tets, result.faces, mask, size)
+    assert corners.x.shape[0] >= 4
+    held = np.flatnonzero((cons.kind == opt.FIXED) & (cons.nref == 3))
+    c = held[0]
+    k = int(np.argmin(np.linalg.norm(corners.x - Z[c], axis=1)))
+    np.testing.assert_allclose(corners.x[k], Z[c])
+    # demote it to an edge vertex a little way along one of its creases, as a twin's snap does
+    lost = cons.subset(np.arange(len(Z)))
+    lost.kind[c], lost.nref[c] = opt.EDGE, 2
+    lost.leaf[c, 2] = -1
+    direction = opt._unit(np.cross(cons.nrm[c, 0], cons.nrm[c, 1]))
+    for step, back in ((0.02, True), (0.2, False)):
+        # along the crease into the body (the other way leaves the domain: u > 0)
+        plus, minus = Z[c] + step * size[c] * direction, Z[c] - step * size[c] * direction
+        Zl = Z.copy()
+        Zl[c] = plus if f(plus[None])[0] < f(minus[None])[0] else minus
+        Zr, cr, done = opt.restore_corners(Zl, result.tets, lost, corners, size)
+        assert done == int(back)
+        if back:
+            np.testing.assert_allclose(Zr[c], corners.x[k])
+            assert cr.kind[c] == opt.FIXED and cr.nref[c] == 3
+            assert lost.kind[c] == opt.EDGE  # the input is not modified
+        else:
+            np.testing.assert_array_equal(Zr, Zl)
