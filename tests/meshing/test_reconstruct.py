@@ -319,6 +319,67 @@ def test_soup_repair_orients_outward_and_removes_strays():
     assert np.all(soup(0.8 * x) < 0) and np.all(soup(1.2 * x) > 0)
 
 
+def cube_soup(n=6):
+    """The cube [-1, 1]^3, an n x n grid of split squares per side (every side with its own
+    copy of the vertices: the weld merges them); outward; points (k, 3), faces (m, 3)."""
+    t = np.linspace(-1.0, 1.0, n + 1)
+    a, b = np.meshgrid(t, t, indexing="ij")
+    grid = np.stack([a.ravel(), b.ravel()], axis=1)
+    i = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
+    tris = np.concatenate(
+        [np.stack([i, i + n + 1, i + n + 2], 1), np.stack([i, i + n + 2, i + 1], 1)]
+    )
+    pts, faces = [], []
+    for axis in range(3):
+        for side in (-1.0, 1.0):
+            p = np.insert(grid, axis, side, axis=1)
+            f = tris + len(pts) * len(grid)
+            geo = p[tris]
+            out = np.cross(geo[:, 1] - geo[:, 0], geo[:, 2] - geo[:, 0])[:, axis] * side < 0
+            f[out] = f[out][:, [0, 2, 1]]
+            pts.append(p)
+            faces.append(f)
+    return np.concatenate(pts), np.concatenate(faces)
+
+
+def test_soup_holes_at_a_sharp_edge_and_a_corner_are_filled_with_the_edge_and_the_corner():
+    """Missing faces next to a sharp edge turn the field (the plane across the edge takes
+    over their weight): u moved by 1.2 eps there, the zero level up to 2.4 eps off the cube
+    (intact: 0.24 eps). Filled, the field is the intact soup's (2.7e-4 eps): a lost corner
+    comes back as the fan around the point where its planes meet, a pair across the edge
+    with the edge, a lone triangle as itself."""
+    p, f = cube_soup()
+    geo = p[f]
+    corner = np.isclose(geo, 1.0).all(axis=2).any(axis=1)  # the star of (1, 1, 1): 6 faces
+    crease = np.isclose(geo[:, :, 0], 1.0) & np.isclose(geo[:, :, 1], 1.0)
+    pair = (crease & (geo[:, :, 2] > -1e-9) & (geo[:, :, 2] < 1 / 3 + 1e-9)).sum(axis=1) == 2
+    flat = np.flatnonzero(np.isclose(geo[:, :, 2], -1.0).all(axis=1))[:1]
+    gone = corner | pair
+    gone[flat] = True
+    assert (corner.sum(), pair.sum()) == (6, 2)
+    # the field near the holes: as the intact soup's, not as the holed one's
+    rng = np.random.default_rng(0)
+    z = rng.uniform(-0.3, 1.0, 300)
+    s = 1 - rng.uniform(0, 0.4, 300)
+    x = np.concatenate([np.stack([np.ones_like(z), s, z], 1), np.stack([s, np.ones_like(z), z], 1)])
+    x = np.concatenate([x, x - 0.05 * np.array([1.0, 1.0, 0.0])])
+    eps = 0.05
+    intact = TriangleSoup(p, f, epsilon=eps).field.value(x)
+    holed = TriangleSoup(p, f[~gone], epsilon=eps, repair=False).field.value(x)
+    filled = TriangleSoup(p, f[~gone], epsilon=eps)
+    assert np.abs(holed - intact).max() > 0.5 * eps
+    assert np.abs(filled.field.value(x) - intact).max() < 1e-3 * eps
+    v, fr, stats = repair_soup(p, f[~gone])
+    assert (stats["holes_filled"], stats["vertices_added"]) == (3, 1)
+    assert np.allclose(v[-1], [1.0, 1.0, 1.0])
+    tri = v[fr]
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.isclose(0.5 * np.linalg.norm(cr, axis=1).sum(), 24.0)  # no fold, no overlap
+    assert np.isclose(np.einsum("ij,ij->i", tri[:, 0], cr).sum() / 6.0, 8.0)
+    assert np.all(np.abs(tri).max(axis=2) > 1 - 1e-12)  # every face on a side of the cube
+    assert filled.samples.shape[0] == len(np.unique(v[fr[fr < len(v) - 1]], axis=0))
+
+
 def test_open_sheet_is_bounded_by_its_clip_box():
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
     soup = TriangleSoup(v, [[0, 1, 2], [0, 2, 3]], epsilon=0.05)
