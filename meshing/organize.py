@@ -101,9 +101,14 @@ class OrganizeParams:
     """(c) holds when at most this share of the boundary faces fails (6)."""
     needle_share: float = 0.0
     """(d) tolerates needles up to this share of the tets."""
-    patience: int = 50
+    patience: int = 20
     """Stop when (a) holds and the failure count of (b)-(d) has not reached a new minimum in
-    this many iterations (the connectivity oscillates; the paper notes no equilibrium)."""
+    this many iterations (the connectivity oscillates; the paper notes no equilibrium). The loop
+    then goes on from the positions of that minimum, so waiting longer only pays when a later
+    check beats it. Measured with 50 on the benchmark cases that stagnate (D3, D5, D6, D7): the
+    minimum came at iteration 61-80 and no check of the next 50 iterations beat it (their counts
+    oscillate 10-60 % above it); 20, two checks at ``check_every`` 10, gives the same meshes 30
+    iterations (a fifth of the self-organization) sooner."""
 
 
 @dataclass
