@@ -687,7 +687,11 @@ class Constraints:
 
 
 def _signed_volumes6(points: FloatArray, tets: np.ndarray) -> FloatArray:
-    X = points[tets]
+    return _volumes6_of(points[tets])
+
+
+def _volumes6_of(X: FloatArray) -> FloatArray:
+    """Six times the signed volumes of the tets with corners ``X (m, 4, 3)``."""
     q = X[:, 1:] - X[:, :1]
     return np.einsum("mi,mi->m", np.cross(q[:, 0], q[:, 1]), q[:, 2])
 
@@ -1026,12 +1030,14 @@ def split_crease_chords(
                 continue
             q = n + len(new_x)
             t1, t2 = tets[ring].copy(), tets[ring].copy()
+            X0 = points[t1]  # (r, 4, 3): the ring's corners; q replaces b in t1, a in t2
+            X1, X2 = X0.copy(), X0.copy()
+            X1[t1 == b[c]] = x[c]
+            X2[t2 == a[c]] = x[c]
             t1[t1 == b[c]] = q
             t2[t2 == a[c]] = q
-            X = np.concatenate([points, np.asarray(new_x).reshape(-1, 3), x[c][None]])
-            v_old = _signed_volumes6(points, tets[ring])
-            v1, v2 = _signed_volumes6(X, t1), _signed_volumes6(X, t2)
-            if (np.minimum(v1, v2) <= 0.01 * v_old).any():
+            v_old = _volumes6_of(X0)
+            if (np.minimum(_volumes6_of(X1), _volumes6_of(X2)) <= 0.01 * v_old).any():
                 continue
             used[ring] = True
             drop.append(ring)
