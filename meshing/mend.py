@@ -280,7 +280,7 @@ class CollapseStats:
     rounds: int = 0
 
 
-class _Stars:
+class Stars:
     """The cells around each vertex: ``stars(v) -> (k,) int`` row indices of ``cells``."""
 
     def __init__(self, cells: IntArray, n: int, width: int = 4) -> None:
@@ -388,9 +388,9 @@ def collapse_pinned_edges(
         first = rank[a[idx]] >= rank[b[idx]]
         gone = np.where(first, b[idx], a[idx])
         stay = np.where(first, a[idx], b[idx])
-        star = _Stars(tets, n)
+        star = Stars(tets, n)
         bfaces = boundary_faces(tets)[0]
-        bstar = _Stars(bfaces, n, width=3)
+        bstar = Stars(bfaces, n, width=3)
         locked = np.zeros(n, dtype=bool)
         drop = np.zeros(len(tets), dtype=bool)
         new_tets = tets.copy()

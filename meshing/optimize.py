@@ -44,7 +44,7 @@ import numpy as np
 
 from meshing._typing import FloatArray
 from meshing.flips import FlipStats, peel_slivers, remove_edges
-from meshing.mend import CollapseStats, collapse_pinned_edges
+from meshing.mend import CollapseStats, Stars, collapse_pinned_edges
 
 THETA = 0.8
 """Weight of the volume term mu in phi (C9)."""
@@ -926,15 +926,13 @@ def restore_corners(
     points = points.copy()
     cons = cons.subset(np.arange(points.shape[0]))
     dist, near = cKDTree(points[held]).query(corners.x, k=1)
-    flat = tets.ravel()
-    by_vertex = np.argsort(flat, kind="stable")
-    start = np.searchsorted(flat[by_vertex], np.arange(points.shape[0] + 1))
+    stars = Stars(tets, points.shape[0])
     done = 0
     for c in np.argsort(dist, kind="stable"):
         v = int(held[near[c]])
         if dist[c] > RESTORE_REL * size[v] or cons.nref[v] == 3:
             continue  # the corner has its vertex, or none is near enough to go there
-        star = by_vertex[start[v] : start[v + 1]] // 4
+        star = stars(v)
         old = points[v].copy()
         points[v] = corners.x[c]
         if (_signed_volumes6(points, tets[star]) <= 0).any():
@@ -965,7 +963,7 @@ def split_crease_chords(
     delta: float,
     tol: float = CHORD_REL,
     passes: int = 2,
-) -> tuple[FloatArray, np.ndarray, Constraints, FloatArray, FloatArray, int]:
+) -> tuple[FloatArray, np.ndarray, np.ndarray, Constraints, FloatArray, int]:
     """Split the crease chords that miss their crease by more than ``tol * M f``
     (:data:`CHORD_REL`).
 
@@ -979,10 +977,9 @@ def split_crease_chords(
 
     points : (n, 3); tets : (m, 4) positively oriented; faces : (k, 3) outward boundary faces;
     cons : Constraints of the n vertices; size : (n,) local ``M f``; delta : active-set width
-    returns : points (n', 3), tets (m', 4), Constraints (n'), size (n'), the new points'
-    positions (n' - n, 3), the number of chords split
+    returns : points (n', 3) (the new ones last), tets (m', 4), their boundary faces, Constraints
+    (n'), size (n'), the number of chords split (n' - n)
     """
-    n0 = points.shape[0]
     split = 0
     for _ in range(passes):
         if len(faces) == 0:
@@ -1012,10 +1009,7 @@ def split_crease_chords(
         order = np.flatnonzero(good)[np.argsort(-dev[good], kind="stable")]
         if order.size == 0:
             break
-        # vertex -> tets (CSR) to find the ring of each chord
-        flat = tets.ravel()
-        by_vertex = np.argsort(flat, kind="stable")
-        start = np.searchsorted(flat[by_vertex], np.arange(points.shape[0] + 1))
+        stars = Stars(tets, points.shape[0])  # to find the ring of each chord
         used = np.zeros(tets.shape[0], dtype=bool)
         drop: list[np.ndarray] = []
         new_tets: list[np.ndarray] = []
@@ -1023,9 +1017,7 @@ def split_crease_chords(
         new_of: list[int] = []
         n = points.shape[0]
         for c in order:
-            ta = by_vertex[start[a[c]] : start[a[c] + 1]] // 4
-            tb = by_vertex[start[b[c]] : start[b[c] + 1]] // 4
-            ring = np.intersect1d(ta, tb)
+            ring = np.intersect1d(stars(a[c]), stars(b[c]))
             if ring.size == 0 or used[ring].any():
                 continue
             q = n + len(new_x)
@@ -1059,7 +1051,7 @@ def split_crease_chords(
         size = np.concatenate([size, sz[np.asarray(new_of)]])
         faces, _ = boundary_vertices(tets, None, points.shape[0])
         split += k
-    return points, tets, cons, size, points[n0:], split
+    return points, tets, faces, cons, size, split
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1269,6 +1261,12 @@ class OptimizeResult:
     """Their outward boundary faces."""
     kept: np.ndarray | None = None
     """(n',) the input index of each point (-1: a point added on a crease chord)."""
+
+
+def _search_delta(size: FloatArray, bmask: np.ndarray) -> float:
+    """The active-set width of the projections: ``_SEARCH_REL`` times the largest boundary
+    ``M f`` (of any vertex when there is no boundary)."""
+    return _SEARCH_REL * float(size[bmask].max(initial=size.max(initial=1.0)))
 
 
 def _sizes(sizing, x: FloatArray) -> FloatArray:
@@ -1628,7 +1626,7 @@ def optimize_mesh(
     collapsed = CollapseStats()
     # on a valid mesh only: a tangled one is untangled first, connectivity as given
     collapse = collapse and inverted_before == 0
-    restored = 0
+    restored = chords = 0
     if collapse and boundary == "slip" and len(faces):
         # corners first, so that the collapse takes their twins into them (and again after it,
         # for the corners whose move a twin blocked)
@@ -1640,20 +1638,16 @@ def optimize_mesh(
             cons = cons.subset(kept)
             points_in, size_v = points_in[kept], size_v[kept]
             faces, bmask = boundary_vertices(tets, None, len(kept))
-            n, m = Z.shape[0], tets.shape[0]
-    chords = 0
-    if collapse and boundary == "slip" and len(faces):
         Z, cons, again = restore_corners(Z, tets, cons, corners, size_v)
         restored += again
-        delta = _SEARCH_REL * float(size_v[bmask].max(initial=size_v.max(initial=1.0)))
-        Z, tets, cons, size_v, x_new, chords = split_crease_chords(
-            Z, tets, faces, cons, f, size_v, delta
+        Z, tets, faces, cons, size_v, chords = split_crease_chords(
+            Z, tets, faces, cons, f, size_v, _search_delta(size_v, bmask)
         )
         if chords:
-            points_in = np.concatenate([points_in, x_new])
+            points_in = np.concatenate([points_in, Z[-chords:]])
             kept = np.concatenate([kept, np.full(chords, -1, dtype=kept.dtype)])
-            faces, bmask = boundary_vertices(tets, None, Z.shape[0])
-            n, m = Z.shape[0], tets.shape[0]
+            bmask = boundary_vertices(tets, faces, Z.shape[0])[1]
+        n, m = Z.shape[0], tets.shape[0]
     flipped = FlipStats()
     if collapse:
         # interior edges only: the boundary faces and the constraints stay as they are
@@ -1666,7 +1660,7 @@ def optimize_mesh(
                 faces, _ = boundary_vertices(tets, None, n)
         m = tets.shape[0]
     system = ReducedSystem(tets, cons.ncol)
-    delta = _SEARCH_REL * float(size_v[bmask].max(initial=size_v.max(initial=1.0)))
+    delta = _search_delta(size_v, bmask)
     u0, g0 = (
         f.eval(points_in[faces].mean(axis=1))
         if len(faces) and boundary == "slip"

@@ -476,12 +476,13 @@ def test_chords_that_miss_their_crease_are_split_onto_it(cylinder):
     assert len(e0) > 20
     tol = 0.02  # below the sagitta of most rim chords (about 0.04 M f at this h)
     delta = 0.5 * float(size.max())
-    Z2, tets2, cons2, size2, x_new, k = opt.split_crease_chords(
+    Z2, tets2, faces2, cons2, size2, k = opt.split_crease_chords(
         Z, result.tets, result.faces, cons, f, size, delta, tol=tol
     )
     n = len(Z)
-    assert k == len(x_new) == len(Z2) - n >= 10 and len(cons2.kind) == len(size2) == len(Z2)
-    np.testing.assert_array_equal(Z2[n:], x_new)
+    assert k == len(Z2) - n >= 10 and len(cons2.kind) == len(size2) == len(Z2)
+    np.testing.assert_array_equal(Z2[:n], Z)  # the old points stay, the new ones come last
+    x_new = Z2[n:]
     # the new points are edge vertices exactly on the rim (both pieces: wall and cap)
     r = np.hypot(x_new[:, 0], x_new[:, 1])
     assert np.abs(r - 0.3).max() < 1e-3 * H_CYL and np.abs(np.abs(x_new[:, 2]) - 0.3).max() < 1e-3
@@ -489,7 +490,11 @@ def test_chords_that_miss_their_crease_are_split_onto_it(cylinder):
     # each split chord became two tets per tet around it; all positive, the surface still closed
     assert len(tets2) > len(result.tets)
     assert (tet_volumes(Z2, tets2) > 0).all()
-    faces2 = boundary_faces(tets2)[0]
+    # the faces returned are the boundary of the new tets
+    np.testing.assert_array_equal(
+        np.unique(np.sort(faces2, axis=1), axis=0),
+        np.unique(np.sort(boundary_faces(tets2)[0], axis=1), axis=0),
+    )
     sc = surface_check(faces2, len(Z2))
     assert sc["closed"] and sc["manifold"] and sc["euler"] == 2
     # the rim is followed better: the worst chord misses it by less, and the volume came closer
@@ -500,7 +505,7 @@ def test_chords_that_miss_their_crease_are_split_onto_it(cylinder):
         tet_volumes(Z, result.tets).sum() - exact
     )
     # with the default tolerance (0.08 M f) no chord of this mesh is split: they all lie closer
-    _, _, _, _, _, k0 = opt.split_crease_chords(Z, result.tets, result.faces, cons, f, size, delta)
+    *_, k0 = opt.split_crease_chords(Z, result.tets, result.faces, cons, f, size, delta)
     assert k0 == 0 and dev0.max() < opt.CHORD_REL * opt.F_SCALE * H_CYL
 
 
