@@ -987,3 +987,340 @@ def removable(tets, ext, cond, guarded, bcount) -> np.ndarray:
                     break
             out[t] = ok
     return out
+
+
+# --------------------------------------------------------------------------- optimization
+#
+# The per-tet parts of meshing.optimize (ALGORITHM.md section 7): the element measure phi of
+# S = X^T B / s, its vertex gradient and its PSD-projected, basis-reduced vertex Hessian. They
+# repeat the numpy code of optimize.element_derivatives_numpy operation for operation, so they
+# are equal bit for bit (tests/meshing/test_optimize_kernels.py): einsum's summation orders on
+# this numpy, found by test, are "mai,aj->mij", "aj,mjc->mac", "mcd,mcx->mdx",
+# "mdai,maic->mdac", "makc,mak->mac" and the strided "mi,mi->m" in sequence from 0.0, the
+# contiguous 3-term "mi,mi->m" and "aj,mij->mai" as (p0 + p2) + p1 (two SSE lanes), "mij,mij->m"
+# as the two lanes of the even and odd products; numpy's stacked ``W^T @ W`` is OpenBLAS's SYRK,
+# one fused multiply-add per term in order. The SVD and the 3 x 3 eigh stay LAPACK's (numpy).
+
+from llvmlite import ir as llvm_ir  # noqa: E402
+from numba.core import cgutils  # noqa: E402
+from numba.extending import intrinsic  # noqa: E402
+
+_OPT_JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+
+@nb.njit(**_OPT_JIT)
+def _opt_chi(d, eps):
+    """optimize.chi at one ``d``: chi, chi', chi''."""
+    r = math.sqrt(eps * eps + d * d)
+    if d > 0:
+        c = 0.5 * (d + r)
+    elif r > 0:
+        c = eps * eps / (2.0 * (r - d))
+    else:
+        c = 0.0
+    if r > 0:
+        c1 = c / r
+        c2 = eps * eps / (2.0 * r**3.0)
+    else:
+        c1 = 0.5
+        c2 = 0.0
+    return c, c1, c2
+
+
+@nb.njit(**_OPT_JIT)
+def _opt_phi(t, d, eps, theta, order):
+    """optimize._phi_scalars at one ``(t, d)``: phi, F_t, F_d, F_td, F_dd (the derivatives
+    past ``order`` are 0)."""
+    c, c1, c2 = _opt_chi(d, eps)
+    ok = c > 0
+    cs = c if ok else 1.0
+    g = cs ** (-2.0 / 3.0) / 3.0
+    n = d * d + 1.0
+    phi = theta * n / (2.0 * cs) + (1.0 - theta) * t * g if ok else np.inf
+    if order == 0:
+        return phi, 0.0, 0.0, 0.0, 0.0
+    g1 = -(2.0 / 9.0) * cs ** (-5.0 / 3.0) * c1
+    a = 2.0 * d * cs - n * c1
+    mu1 = a / (2.0 * cs * cs)
+    f_t = (1.0 - theta) * g
+    f_d = theta * mu1 + (1.0 - theta) * t * g1
+    if order == 1:
+        return phi, f_t, f_d, 0.0, 0.0
+    g2 = -(2.0 / 9.0) * (cs ** (-5.0 / 3.0) * c2 - (5.0 / 3.0) * cs ** (-8.0 / 3.0) * c1 * c1)
+    mu2 = ((2.0 * cs - n * c2) * cs - 2.0 * c1 * a) / (2.0 * cs**3.0)
+    f_td = (1.0 - theta) * g1
+    f_dd = theta * mu2 + (1.0 - theta) * t * g2
+    return phi, f_t, f_d, f_td, f_dd
+
+
+@nb.njit(**_OPT_JIT)
+def _opt_jacobian(X, k, bref, s, S):
+    """``S = X^T B / s`` of tet ``k`` into ``S (3, 3)`` (optimize.element_jacobians)."""
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for a in range(4):
+                acc += X[k, a, i] * bref[a, j]
+            S[i, j] = acc / s
+
+
+@nb.njit(**_OPT_JIT)
+def _opt_invariants(S, cof):
+    """optimize._invariants: fills ``cof (3, 3)``, returns ``t = |S|^2`` and ``d = det S``."""
+    for c in range(3):
+        p = (c + 1) % 3
+        q = (c + 2) % 3
+        cof[0, c] = S[1, p] * S[2, q] - S[2, p] * S[1, q]
+        cof[1, c] = S[2, p] * S[0, q] - S[0, p] * S[2, q]
+        cof[2, c] = S[0, p] * S[1, q] - S[1, p] * S[0, q]
+    d = 0.0 + S[0, 0] * cof[0, 0] + S[1, 0] * cof[1, 0] + S[2, 0] * cof[2, 0]
+    even = 0.0
+    odd = 0.0
+    for e in range(3, -1, -1):  # the products 0, 2, 4, 6 and 1, 3, 5, 7 summed from the back
+        x = S[(2 * e) // 3, (2 * e) % 3]
+        y = S[(2 * e + 1) // 3, (2 * e + 1) % 3]
+        even = x * x + even
+        odd = y * y + odd
+    even = S[2, 2] * S[2, 2] + even
+    t = 0.0 + (even + (0.0 + odd))
+    return t, d
+
+
+@nb.njit(**_OPT_JIT)
+def _opt_gradient(S, cof, s, w, f_t, f_d, bref, G):
+    """``G (4, 3) = (w / s) B dphi`` with ``dphi = 2 F_t S + F_d cof`` (unscaled by a power)."""
+    dphi = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            dphi[i, j] = 2.0 * f_t * S[i, j] + f_d * cof[i, j]
+    ws = w / s
+    for a in range(4):
+        for i in range(3):
+            p0 = bref[a, 0] * dphi[i, 0]
+            p1 = bref[a, 1] * dphi[i, 1]
+            p2 = bref[a, 2] * dphi[i, 2]
+            G[a, i] = ws * (0.0 + ((p0 + p2) + p1))
+
+
+@nb.njit(parallel=True, **_OPT_JIT)
+def tet_energies(X, s, bref, unit_volume, eps, theta, power):
+    """optimize.element_energy: ``w phi^power`` with ``w = unit_volume s^3``.
+
+    X : (m, 4, 3) float, the tets' corners; s : (m,) float; bref : (4, 3) optimize._BREF
+    returns : (m,) float (+inf where chi <= 0)
+    """
+    m = X.shape[0]
+    out = np.empty(m)
+    for k in nb.prange(m):
+        S = np.empty((3, 3))
+        cof = np.empty((3, 3))
+        _opt_jacobian(X, k, bref, s[k], S)
+        t, d = _opt_invariants(S, cof)
+        phi = _opt_phi(t, d, eps, theta, 0)[0]
+        w = unit_volume * s[k] ** 3.0
+        out[k] = w * (phi if power == 1.0 else phi**power)
+    return out
+
+
+@nb.njit(parallel=True, **_OPT_JIT)
+def tet_gradients(X, s, bref, unit_volume, eps, theta, power):
+    """optimize.element_derivatives with ``hessian="none"``: energies and vertex gradients.
+
+    X : (m, 4, 3) float; s : (m,) float; bref : (4, 3)
+    returns : E (m,), G (m, 4, 3), phi (m,)
+    """
+    m = X.shape[0]
+    E = np.empty(m)
+    G = np.empty((m, 4, 3))
+    phis = np.empty(m)
+    for k in nb.prange(m):
+        S = np.empty((3, 3))
+        cof = np.empty((3, 3))
+        _opt_jacobian(X, k, bref, s[k], S)
+        t, d = _opt_invariants(S, cof)
+        phi, f_t, f_d, _, _ = _opt_phi(t, d, eps, theta, 1)
+        w = unit_volume * s[k] ** 3.0
+        _opt_gradient(S, cof, s[k], w, f_t, f_d, bref, G[k])
+        phis[k] = phi
+        if power == 1.0:
+            E[k] = w * phi
+        else:
+            E[k] = w * phi**power
+            scale = power * phi ** (power - 1.0)
+            for a in range(4):
+                for i in range(3):
+                    G[k, a, i] = scale * G[k, a, i]
+    return E, G, phis
+
+
+@nb.njit(parallel=True, **_OPT_JIT)
+def tet_jacobians(X, s, bref):
+    """optimize.element_jacobians: ``S = X^T B / s``.
+
+    X : (m, 4, 3) float; s : (m,) float; bref : (4, 3)
+    returns : (m, 3, 3)
+    """
+    m = X.shape[0]
+    S = np.empty((m, 3, 3))
+    for k in nb.prange(m):
+        _opt_jacobian(X, k, bref, s[k], S[k])
+    return S
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a b + c`` rounded once (llvm.fma): OpenBLAS's GEMM/SYRK kernels accumulate so."""
+    sig = nb.types.float64(nb.types.float64, nb.types.float64, nb.types.float64)
+
+    def codegen(context, builder, signature, args):
+        fnty = llvm_ir.FunctionType(llvm_ir.DoubleType(), [llvm_ir.DoubleType()] * 3)
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@nb.njit(**_OPT_JIT)
+def _det3_negative(W):
+    """``det W < 0`` for a 3 x 3 orthogonal W (its determinant is +-1: the sign is robust)."""
+    d = (
+        W[0, 0] * (W[1, 1] * W[2, 2] - W[1, 2] * W[2, 1])
+        - W[0, 1] * (W[1, 0] * W[2, 2] - W[1, 2] * W[2, 0])
+        + W[0, 2] * (W[1, 0] * W[2, 1] - W[1, 1] * W[2, 0])
+    )
+    return d < 0
+
+
+_OPT_PAIRS = np.array([[1, 2, 0], [0, 2, 1], [0, 1, 2]], dtype=np.int64)
+"""optimize._PAIRS: the index pairs of the flip and twist modes and the third index."""
+
+
+@nb.njit(parallel=True, **_OPT_JIT)
+def tet_scaling_systems(U, sig, Vt, eps, theta):
+    """optimize._rotation_svd and the scaling block ``K`` of optimize._eigensystem from LAPACK's
+    SVD ``S = U diag(sig) Vt``: U and V turned into rotations (sig[2] takes the signs), the
+    3 x 3 Hessian ``K`` in ``sig`` and the flip and twist eigenvalues, bit for bit.
+
+    U, Vt : (m, 3, 3); sig : (m, 3) (np.linalg.svd)
+    returns : U (m, 3, 3), V (m, 3, 3), sig (m, 3), K (m, 3, 3), lam (m, 9) with lam[:, 3:]
+    filled (flip 3-5, twist 6-8; 0-2 are the eigenvalues of K, left 0)
+    """
+    m = U.shape[0]
+    Uo = U.copy()
+    V = np.empty((m, 3, 3))
+    sg = sig.copy()
+    K = np.empty((m, 3, 3))
+    lam = np.zeros((m, 9))
+    for k in nb.prange(m):
+        for i in range(3):
+            for j in range(3):
+                V[k, i, j] = Vt[k, j, i]
+        if _det3_negative(Uo[k]):
+            for i in range(3):
+                Uo[k, i, 2] *= -1.0
+            sg[k, 2] *= -1.0
+        if _det3_negative(V[k]):
+            for i in range(3):
+                V[k, i, 2] *= -1.0
+            sg[k, 2] *= -1.0
+        s0, s1, s2 = sg[k, 0], sg[k, 1], sg[k, 2]
+        t = 0.0 + ((s0 * s0 + s2 * s2) + s1 * s1)
+        d = s0 * s1 * s2
+        _, f_t, f_d, f_td, f_dd = _opt_phi(t, d, eps, theta, 2)
+        c = (s1 * s2, s0 * s2, s0 * s1)
+        for i in range(3):
+            for j in range(3):
+                eye = 1.0 if i == j else 0.0
+                sc = sg[k, i] * c[j] + sg[k, j] * c[i]
+                K[k, i, j] = ((2.0 * f_t) * eye + (2.0 * f_td) * sc) + f_dd * (c[i] * c[j])
+        for p in range(3):
+            i, j, kk = _OPT_PAIRS[p, 0], _OPT_PAIRS[p, 1], _OPT_PAIRS[p, 2]
+            K[k, i, j] += f_d * sg[k, kk]
+            K[k, j, i] += f_d * sg[k, kk]
+            lam[k, 3 + p] = 2.0 * f_t - f_d * sg[k, kk]
+            lam[k, 6 + p] = 2.0 * f_t + f_d * sg[k, kk]
+    return Uo, V, sg, K, lam
+
+
+@nb.njit(parallel=True, **_OPT_JIT)
+def tet_psd_hessians(U, V, q, lam, s, w, bref, bases, reduce, G, phi, power, correct):
+    """The PSD vertex Hessians of optimize.element_derivatives_numpy (``hessian="psd"``) from
+    the eigensystem: the nine modes in vertex space (``u_a v_b^T -> (B v_b / s) (x) u_a``),
+    reduced to the bases of the tets ``reduce``, scaled by ``sqrt(w max(lam, 0))`` and
+    multiplied out as numpy's ``W^T @ W`` does (BLAS SYRK: fused multiply-adds over the modes
+    in order), then, with ``correct``, ``scale H + c2 g g^T`` for the power; bit for bit.
+
+    U, V, q : (m, 3, 3); lam : (m, 9); s, w : (m,); bref : (4, 3); bases : (m, 4, 3, 3)
+    (read where ``reduce (m,) bool`` and, with ``correct``, for g); G : (m, 4, 3) unscaled
+    gradients; phi : (m,); correct : add the power's term (``bases.shape[0] == 0``: g = G)
+    returns : (m, 12, 12)
+    """
+    m = U.shape[0]
+    H = np.empty((m, 12, 12))
+    r2 = np.sqrt(0.5)
+    has_bases = bases.shape[0] > 0
+    for k in nb.prange(m):
+        P = np.empty((4, 3))
+        W = np.empty((9, 12))
+        for a in range(4):
+            for c in range(3):
+                acc = 0.0
+                for j in range(3):
+                    acc += bref[a, j] * V[k, j, c]
+                P[a, c] = acc / s[k]
+        for x in range(4):
+            for y in range(3):
+                col = 3 * x + y
+                for dd in range(3):
+                    acc = 0.0
+                    for c in range(3):
+                        acc += q[k, c, dd] * (P[x, c] * U[k, y, c])
+                    W[dd, col] = acc
+                for p in range(3):
+                    i, j = _OPT_PAIRS[p, 0], _OPT_PAIRS[p, 1]
+                    oij = P[x, i] * U[k, y, j]
+                    oji = P[x, j] * U[k, y, i]
+                    W[3 + p, col] = r2 * (oij + oji)
+                    W[6 + p, col] = r2 * (oij - oji)
+        if reduce[k]:
+            for mode in range(9):
+                for x in range(4):
+                    w0 = W[mode, 3 * x]
+                    w1 = W[mode, 3 * x + 1]
+                    w2 = W[mode, 3 * x + 2]
+                    for c in range(3):
+                        acc = 0.0
+                        acc += w0 * bases[k, x, 0, c]
+                        acc += w1 * bases[k, x, 1, c]
+                        acc += w2 * bases[k, x, 2, c]
+                        W[mode, 3 * x + c] = acc
+        for mode in range(9):
+            lm = lam[k, mode]
+            f = math.sqrt(w[k] * (lm if (lm >= 0.0 or lm != lm) else 0.0))
+            for col in range(12):
+                W[mode, col] = W[mode, col] * f
+        Hk = H[k]
+        for p in range(12):
+            for r in range(p, 12):
+                acc = 0.0
+                for mode in range(9):
+                    acc = _fma(W[mode, p], W[mode, r], acc)
+                Hk[p, r] = acc
+                Hk[r, p] = acc
+        if correct:
+            g = np.empty(12)
+            for x in range(4):
+                for c in range(3):
+                    if has_bases:
+                        acc = 0.0
+                        for i in range(3):
+                            acc += bases[k, x, i, c] * G[k, x, i]
+                        g[3 * x + c] = acc
+                    else:
+                        g[3 * x + c] = G[k, x, c]
+            scale = power * phi[k] ** (power - 1.0)
+            c2 = (power - 1.0) * scale / (phi[k] * w[k])
+            for p in range(12):
+                for r in range(12):
+                    Hk[p, r] = scale * Hk[p, r] + c2 * (g[p] * g[r])
+    return H

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from meshing import kernels as _kernels
 from meshing._typing import FloatArray
 from meshing.flips import FlipStats, peel_slivers, remove_edges
 from meshing.mend import CollapseStats, Stars, collapse_pinned_edges
@@ -345,13 +346,26 @@ def element_energy(
     """Element energies ``E_k = w_k phi(S_k)^power`` with ``w_k = UNIT_VOLUME s_k^3``.
 
     ``power = 1`` is the functional of the paper; ``power > 1`` weights the worst elements
-    more (the sharpening phase of :func:`optimize_mesh`).
+    more (the sharpening phase of :func:`optimize_mesh`). The numba kernel
+    :func:`meshing.kernels.tet_energies`, equal bit for bit to :func:`element_energy_numpy`.
 
     X : (m, 4, 3); s : (m,)
     returns : (m,) float (``+inf`` for a tet with ``chi <= 0``)
     """
+    X, s = _f64(X), _f64(s)
+    return _kernels.tet_energies(X, s, _BREF, UNIT_VOLUME, float(eps), float(theta), float(power))
+
+
+def element_energy_numpy(
+    X: FloatArray, s: FloatArray, eps: float = 0.0, theta: float = THETA, power: float = 1.0
+):
+    """The numpy reference of :func:`element_energy`."""
     phi = phi_value(element_jacobians(X, s), eps, theta)
     return UNIT_VOLUME * s**3 * (phi if power == 1.0 else phi**power)
+
+
+def _f64(a) -> FloatArray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def _reduce_hessians(H: FloatArray, bases: FloatArray) -> FloatArray:
@@ -370,7 +384,60 @@ def element_derivatives(
     bases: FloatArray | None = None,
     power: float = 1.0,
 ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
-    """Element energies, vertex gradients and vertex Hessians (chain rule through ``S = X^T B``).
+    """Element energies, vertex gradients and vertex Hessians: :func:`element_derivatives_numpy`
+    by the numba kernels of :mod:`meshing.kernels` for ``hessian="psd"`` and ``"none"``.
+
+    Everything is equal bit for bit to the numpy reference: energies and gradients
+    (:func:`meshing.kernels.tet_gradients`) and the PSD Hessians, whose SVD and 3 x 3 ``eigh``
+    are LAPACK's batched calls as in the reference, with the rest in numba
+    (:func:`meshing.kernels.tet_scaling_systems`, :func:`meshing.kernels.tet_psd_hessians`,
+    numpy's ``W^T @ W`` as the fused multiply-adds of OpenBLAS's SYRK). The other Hessians
+    (``"eigh"``, ``"exact"``) are the numpy reference's.
+
+    X : (m, 4, 3); s : (m,); bases : (m, 4, 3, 3), optional
+    returns : E (m,), G (m, 4, 3) (not reduced), H (m, 12, 12) or None
+    """
+    if hessian not in ("psd", "none"):
+        return element_derivatives_numpy(X, s, eps, theta, hessian, bases, power)
+    X, s = _f64(X), _f64(s)
+    eps, theta, power = float(eps), float(theta), float(power)
+    E, G, phi = _kernels.tet_gradients(X, s, _BREF, UNIT_VOLUME, eps, theta, 1.0)
+    w = UNIT_VOLUME * s**3
+    scale = None
+    if power != 1.0:
+        with np.errstate(over="ignore", invalid="ignore"):
+            E = w * phi**power
+            scale = power * phi ** (power - 1.0)
+    H = None
+    if hessian == "psd":
+        # LAPACK's SVD and 3 x 3 eigh as in the reference, everything around them in numba
+        m = X.shape[0]
+        U, sig, Vt = np.linalg.svd(_kernels.tet_jacobians(X, s, _BREF))
+        U, V, sig, K, lam = _kernels.tet_scaling_systems(U, sig, Vt, eps, theta)
+        lam[:, 0:3], q = np.linalg.eigh(K)
+        if bases is None:
+            L, red = np.zeros((0, 4, 3, 3)), np.zeros(m, dtype=bool)
+        else:
+            L = _f64(bases)
+            red = ~(L == np.eye(3)).all(axis=(1, 2, 3))
+        correct = scale is not None and bool(np.all(np.isfinite(phi)))
+        H = _kernels.tet_psd_hessians(U, V, q, lam, s, w, _BREF, L, red, G, phi, power, correct)
+    if scale is not None:
+        G = scale[:, None, None] * G
+    return E, G, H
+
+
+def element_derivatives_numpy(
+    X: FloatArray,
+    s: FloatArray,
+    eps: float = 0.0,
+    theta: float = THETA,
+    hessian: str = "psd",
+    bases: FloatArray | None = None,
+    power: float = 1.0,
+) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """Element energies, vertex gradients and vertex Hessians (chain rule through ``S = X^T B``);
+    the numpy reference of :func:`element_derivatives`.
 
     ``dE/dX_ai = w sum_j B_aj (dphi/dS)_ij`` and ``d2E/dX_ai dX_bk = w J^T H9 J`` with
     ``J = _JREF / s``. For ``hessian="psd"`` the modes of the analytic eigensystem are mapped to
