@@ -1000,6 +1000,8 @@ def removable(tets, ext, cond, guarded, bcount) -> np.ndarray:
 # contiguous 3-term "mi,mi->m" and "aj,mij->mai" as (p0 + p2) + p1 (two SSE lanes), "mij,mij->m"
 # as the two lanes of the even and odd products; numpy's stacked ``W^T @ W`` is OpenBLAS's SYRK,
 # one fused multiply-add per term in order. The SVD and the 3 x 3 eigh stay LAPACK's (numpy).
+# All serial: on the shared two cores (load 2-3) prange made the optimizer slower (D2: 9.0 s
+# with two threads, 7.3 s with one).
 
 from llvmlite import ir as llvm_ir  # noqa: E402
 from numba.core import cgutils  # noqa: E402
@@ -1102,7 +1104,7 @@ def _opt_gradient(S, cof, s, w, f_t, f_d, bref, G):
             G[a, i] = ws * (0.0 + ((p0 + p2) + p1))
 
 
-@nb.njit(parallel=True, **_OPT_JIT)
+@nb.njit(**_OPT_JIT)
 def tet_energies(X, s, bref, unit_volume, eps, theta, power):
     """optimize.element_energy: ``w phi^power`` with ``w = unit_volume s^3``.
 
@@ -1111,7 +1113,7 @@ def tet_energies(X, s, bref, unit_volume, eps, theta, power):
     """
     m = X.shape[0]
     out = np.empty(m)
-    for k in nb.prange(m):
+    for k in range(m):
         S = np.empty((3, 3))
         cof = np.empty((3, 3))
         _opt_jacobian(X, k, bref, s[k], S)
@@ -1122,7 +1124,7 @@ def tet_energies(X, s, bref, unit_volume, eps, theta, power):
     return out
 
 
-@nb.njit(parallel=True, **_OPT_JIT)
+@nb.njit(**_OPT_JIT)
 def tet_gradients(X, s, bref, unit_volume, eps, theta, power):
     """optimize.element_derivatives with ``hessian="none"``: energies and vertex gradients.
 
@@ -1133,7 +1135,7 @@ def tet_gradients(X, s, bref, unit_volume, eps, theta, power):
     E = np.empty(m)
     G = np.empty((m, 4, 3))
     phis = np.empty(m)
-    for k in nb.prange(m):
+    for k in range(m):
         S = np.empty((3, 3))
         cof = np.empty((3, 3))
         _opt_jacobian(X, k, bref, s[k], S)
@@ -1153,7 +1155,7 @@ def tet_gradients(X, s, bref, unit_volume, eps, theta, power):
     return E, G, phis
 
 
-@nb.njit(parallel=True, **_OPT_JIT)
+@nb.njit(**_OPT_JIT)
 def tet_jacobians(X, s, bref):
     """optimize.element_jacobians: ``S = X^T B / s``.
 
@@ -1162,7 +1164,7 @@ def tet_jacobians(X, s, bref):
     """
     m = X.shape[0]
     S = np.empty((m, 3, 3))
-    for k in nb.prange(m):
+    for k in range(m):
         _opt_jacobian(X, k, bref, s[k], S[k])
     return S
 
@@ -1195,7 +1197,7 @@ _OPT_PAIRS = np.array([[1, 2, 0], [0, 2, 1], [0, 1, 2]], dtype=np.int64)
 """optimize._PAIRS: the index pairs of the flip and twist modes and the third index."""
 
 
-@nb.njit(parallel=True, **_OPT_JIT)
+@nb.njit(**_OPT_JIT)
 def tet_scaling_systems(U, sig, Vt, eps, theta):
     """optimize._rotation_svd and the scaling block ``K`` of optimize._eigensystem from LAPACK's
     SVD ``S = U diag(sig) Vt``: U and V turned into rotations (sig[2] takes the signs), the
@@ -1211,7 +1213,7 @@ def tet_scaling_systems(U, sig, Vt, eps, theta):
     sg = sig.copy()
     K = np.empty((m, 3, 3))
     lam = np.zeros((m, 9))
-    for k in nb.prange(m):
+    for k in range(m):
         for i in range(3):
             for j in range(3):
                 V[k, i, j] = Vt[k, j, i]
@@ -1242,7 +1244,7 @@ def tet_scaling_systems(U, sig, Vt, eps, theta):
     return Uo, V, sg, K, lam
 
 
-@nb.njit(parallel=True, **_OPT_JIT)
+@nb.njit(**_OPT_JIT)
 def tet_psd_hessians(U, V, q, lam, s, w, bref, bases, reduce, G, phi, power, correct):
     """The PSD vertex Hessians of optimize.element_derivatives_numpy (``hessian="psd"``) from
     the eigensystem: the nine modes in vertex space (``u_a v_b^T -> (B v_b / s) (x) u_a``),
@@ -1259,7 +1261,7 @@ def tet_psd_hessians(U, V, q, lam, s, w, bref, bases, reduce, G, phi, power, cor
     H = np.empty((m, 12, 12))
     r2 = np.sqrt(0.5)
     has_bases = bases.shape[0] > 0
-    for k in nb.prange(m):
+    for k in range(m):
         P = np.empty((4, 3))
         W = np.empty((9, 12))
         for a in range(4):
@@ -1324,3 +1326,126 @@ def tet_psd_hessians(U, V, q, lam, s, w, bref, bases, reduce, G, phi, power, cor
                 for r in range(12):
                     Hk[p, r] = scale * Hk[p, r] + c2 * (g[p] * g[r])
     return H
+
+
+@nb.njit(**_OPT_JIT)
+def scatter_blocks(blk_idx, rows, H, H_old, size):
+    """optimize.ReducedSystem.blocks: ``np.bincount`` of the tets' 3 x 3 blocks into the BSR
+    pattern, in the same order (tet, vertex a, vertex b, row, column), of ``H`` or, with
+    ``H_old`` non-empty, of ``H - H_old[rows]``.
+
+    blk_idx : (m, 144) int; rows : (k,) int, the tets of ``H``; H : (k, 12, 12);
+    H_old : (m, 12, 12) or (0, 12, 12); size : 9 nblocks
+    returns : (size,) float
+    """
+    out = np.zeros(size)
+    diff = H_old.shape[0] > 0
+    for r in range(rows.shape[0]):
+        t = rows[r]
+        for a in range(4):
+            for b in range(4):
+                for i in range(3):
+                    for j in range(3):
+                        v = H[r, 3 * a + i, 3 * b + j]
+                        if diff:
+                            v = v - H_old[t, 3 * a + i, 3 * b + j]
+                        out[blk_idx[t, (4 * a + b) * 9 + 3 * i + j]] += v
+    return out
+
+
+@nb.njit(**_OPT_JIT)
+def _einsum_dot(a, b):
+    """``np.einsum("i,i->", a, b)``: numpy's buffered iteration hands the loop chunks of 8192;
+    each is summed in two SSE lanes, four pairs at a time from the back, and added to the
+    result."""
+    n = a.shape[0]
+    out = 0.0
+    for s0 in range(0, n, 8192):
+        e = min(n, s0 + 8192)
+        l0 = 0.0
+        l1 = 0.0
+        k = s0
+        while e - k >= 8:
+            t0 = a[k + 6] * b[k + 6] + l0
+            t1 = a[k + 7] * b[k + 7] + l1
+            t0 = a[k + 4] * b[k + 4] + t0
+            t1 = a[k + 5] * b[k + 5] + t1
+            t0 = a[k + 2] * b[k + 2] + t0
+            t1 = a[k + 3] * b[k + 3] + t1
+            l0 = a[k] * b[k] + t0
+            l1 = a[k + 1] * b[k + 1] + t1
+            k += 8
+        while k < e:
+            l0 = a[k] * b[k] + l0
+            if k + 1 < e:
+                l1 = a[k + 1] * b[k + 1] + l1
+            k += 2
+        out = out + (l0 + l1)
+    return out
+
+
+@nb.njit(**_OPT_JIT)
+def bsr_matvec3(indptr, indices, data, x):
+    """``A @ x`` for the BSR matrix ``(data (nblocks, 3, 3), indices, indptr)`` as scipy's
+    bsr_matvec sums it (block by block along a row, each row of a block in order).
+
+    returns : (3 n,) float
+    """
+    n = indptr.shape[0] - 1
+    y = np.zeros(3 * n)
+    for i in range(n):
+        for jj in range(indptr[i], indptr[i + 1]):
+            j = indices[jj]
+            for r in range(3):
+                acc = y[3 * i + r]
+                for c in range(3):
+                    acc += data[jj, r, c] * x[3 * j + c]
+                y[3 * i + r] = acc
+    return y
+
+
+@nb.njit(**_OPT_JIT)
+def _block_jacobi(dinv, r, z):
+    """``np.einsum("nij,nj->ni", dinv, r)`` ((p0 + p2) + p1 per row) into ``z``."""
+    for i in range(dinv.shape[0]):
+        for a in range(3):
+            p0 = dinv[i, a, 0] * r[3 * i]
+            p1 = dinv[i, a, 1] * r[3 * i + 1]
+            p2 = dinv[i, a, 2] * r[3 * i + 2]
+            z[3 * i + a] = 0.0 + ((p0 + p2) + p1)
+
+
+@nb.njit(**_OPT_JIT)
+def pcg_bsr3(indptr, indices, data, b, dinv, rtol, maxiter):
+    """optimize._pcg with the block-Jacobi preconditioner ``dinv (n, 3, 3)`` on the BSR
+    matrix of :func:`bsr_matvec3`, operation for operation (same stops, same updates).
+
+    returns : x (3 n,), iterations
+    """
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = np.empty_like(b)
+    _block_jacobi(dinv, r, z)
+    p = z.copy()
+    rz = _einsum_dot(r, z)
+    stop = rtol * math.sqrt(_einsum_dot(b, b))
+    k = 0
+    while k < maxiter:
+        k += 1
+        Ap = bsr_matvec3(indptr, indices, data, p)
+        pAp = _einsum_dot(p, Ap)
+        if not pAp > 0:
+            break
+        alpha = rz / pAp
+        for i in range(x.shape[0]):
+            x[i] = x[i] + alpha * p[i]
+            r[i] = r[i] - alpha * Ap[i]
+        if math.sqrt(_einsum_dot(r, r)) <= stop:
+            break
+        _block_jacobi(dinv, r, z)
+        rz_new = _einsum_dot(r, z)
+        beta = rz_new / rz
+        for i in range(p.shape[0]):
+            p[i] = z[i] + beta * p[i]
+        rz = rz_new
+    return x, k

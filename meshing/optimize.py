@@ -1165,9 +1165,20 @@ class ReducedSystem:
         """
         return np.where(self.pad, 0.0, np.einsum("nic,ni->nc", L, G))
 
-    def blocks(self, Hr: FloatArray, rows: np.ndarray | None = None) -> FloatArray:
+    def blocks(
+        self, Hr: FloatArray, rows: np.ndarray | None = None, old: FloatArray | None = None
+    ) -> FloatArray:
         """(nblocks, 3, 3) blocks ``L_i^T H_ij L_j`` in the BSR pattern, summed over the tets
-        ``rows`` (all when None) whose reduced Hessians are ``Hr (len(rows), 12, 12)``."""
+        ``rows`` (all when None) whose reduced Hessians are ``Hr (len(rows), 12, 12)``; with
+        ``old (m, 12, 12)``, of the change ``Hr - old[rows]``. The scatter is
+        :func:`meshing.kernels.scatter_blocks`, equal bit for bit to :meth:`blocks_numpy`."""
+        rows = np.arange(Hr.shape[0]) if rows is None else np.asarray(rows, dtype=np.int64)
+        old = np.zeros((0, 12, 12)) if old is None else old
+        out = _kernels.scatter_blocks(self.blk_idx, rows, _f64(Hr), old, 9 * self.nblocks)
+        return out.reshape(self.nblocks, 3, 3)
+
+    def blocks_numpy(self, Hr: FloatArray, rows: np.ndarray | None = None) -> FloatArray:
+        """The numpy reference of :meth:`blocks` (without ``old``)."""
         k = Hr.shape[0]
         idx = self.blk_idx if rows is None else self.blk_idx[rows]
         h = Hr.reshape(k, 4, 3, 4, 3).transpose(0, 1, 3, 2, 4)
@@ -1227,12 +1238,14 @@ def _solve_full(sys_: ReducedSystem, blocks: FloatArray, rhs: FloatArray, lam: f
     data = blocks.copy()
     data[sys_.diag_pos] = _damped(blocks[sys_.diag_pos], sys_.pad, lam)
     n3 = 3 * sys_.n
-    A = sp.bsr_matrix((data, sys_.indices, sys_.indptr), shape=(n3, n3))
     b = rhs.ravel()
     if sys_.ndof <= SPLU_MAX_DOF:
+        A = sp.bsr_matrix((data, sys_.indices, sys_.indptr), shape=(n3, n3))
         return spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A").solve(b).reshape(-1, 3)
     dinv = np.linalg.inv(data[sys_.diag_pos])
-    a, _ = _pcg(A, b, lambda r: np.einsum("nij,nj->ni", dinv, r.reshape(-1, 3)).ravel())
+    # _pcg with this preconditioner, in numba (kernels.pcg_bsr3: the same iterates bit for bit)
+    indptr, indices = sys_.indptr.astype(np.int64), sys_.indices.astype(np.int64)
+    a, _ = _kernels.pcg_bsr3(indptr, indices, data, _f64(b), dinv, CG_RTOL, CG_MAXITER)
     return a.reshape(-1, 3)
 
 
@@ -1344,7 +1357,8 @@ def _sizes(sizing, x: FloatArray) -> FloatArray:
 
 
 def _min_det(X: FloatArray, s: FloatArray) -> float:
-    return float(np.linalg.det(element_jacobians(X, s)).min(initial=np.inf))
+    S = _kernels.tet_jacobians(_f64(X), _f64(s), _BREF)  # element_jacobians, bit for bit
+    return float(np.linalg.det(S).min(initial=np.inf))
 
 
 def _dihedral_extremes(points: FloatArray, tets: np.ndarray) -> tuple[float, float]:
@@ -1560,7 +1574,7 @@ class _ElementCache:
 
         X : (m, 4, 3); s : (m,); bases : (m, 4, 3, 3)
         """
-        d = np.linalg.det(element_jacobians(X, s))
+        d = np.linalg.det(_kernels.tet_jacobians(_f64(X), _f64(s), _BREF))
         full = self.H is None or self.key != (eps, power)
         if full:
             redo = np.arange(X.shape[0])
@@ -1578,7 +1592,10 @@ class _ElementCache:
             self.blocks = self._assemble(self.H, None)
         elif redo.size:
             _, _, H = element_derivatives(X[redo], s[redo], eps, bases=bases[redo], power=power)
-            self.blocks += self._assemble(H - self.H[redo], redo)
+            if self.method == "newton":
+                self.blocks += self.system.blocks(H, redo, self.H)
+            else:
+                self.blocks += self._assemble(H - self.H[redo], redo)
             self.H[redo], self.X[redo], self.s[redo], self.d[redo] = H, X[redo], s[redo], d[redo]
         return self.blocks
 

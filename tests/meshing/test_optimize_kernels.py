@@ -179,3 +179,60 @@ def test_degenerate_tets_at_positive_eps(eps):
         E1, G1, H1 = opt.element_derivatives(X, s, eps, bases=L, power=power)
         assert np.array_equal(E1, E0) and np.array_equal(G1, G0) and np.array_equal(H1, H0)
         assert np.all(np.isfinite(H1))
+
+
+def _mesh(seed: int = 12):
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(seed)
+    points = rng.random((300, 3))
+    tets = Delaunay(points).simplices.astype(np.int64)
+    vol = np.linalg.det(points[tets[:, 1:]] - points[tets[:, :1]])
+    tets[vol < 0] = tets[vol < 0][:, [1, 0, 2, 3]]
+    return points, tets
+
+
+def test_block_assembly_equals_bincount_bit_for_bit():
+    points, tets = _mesh()
+    rng = np.random.default_rng(13)
+    ncol = rng.integers(0, 4, len(points))
+    system = opt.ReducedSystem(tets, ncol)
+    m = len(tets)
+    H = rng.normal(size=(m, 12, 12)) * 10.0 ** rng.uniform(-8, 8, (m, 1, 1))
+    assert np.array_equal(system.blocks(H), system.blocks_numpy(H))
+    rows = np.sort(rng.choice(m, m // 3, replace=False))
+    Hn = rng.normal(size=(rows.size, 12, 12))
+    ref = system.blocks_numpy(Hn - H[rows], rows)
+    assert np.array_equal(system.blocks(Hn, rows, H), ref)
+    assert not np.array_equal(system.blocks(Hn, rows), ref)  # the old part counts
+
+
+@pytest.mark.parametrize("maxiter", [5, 300])
+def test_pcg_kernel_equals_the_numpy_pcg_bit_for_bit(maxiter):
+    """kernels.pcg_bsr3 against optimize._pcg on scipy's BSR matrix with the block-Jacobi
+    preconditioner, on a reduced system of real element Hessians (thousands of unknowns, so
+    that the dot products run over several of numpy's 8192-element chunks)."""
+    import scipy.sparse as sp
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(14)
+    points = rng.random((3000, 3))
+    tets = Delaunay(points).simplices.astype(np.int64)
+    vol = np.linalg.det(points[tets[:, 1:]] - points[tets[:, :1]])
+    tets[vol < 0] = tets[vol < 0][:, [1, 0, 2, 3]]
+    system = opt.ReducedSystem(tets, np.full(len(points), 3))
+    H = opt.element_derivatives(points[tets], np.full(len(tets), 0.1), 0.0)[2]
+    blocks = system.blocks(H)
+    blocks[system.diag_pos] = opt._damped(blocks[system.diag_pos], system.pad, 1e-4)
+    n3 = 3 * system.n
+    A = sp.bsr_matrix((blocks, system.indices, system.indptr), shape=(n3, n3))
+    b = np.where(system.pad, 0.0, rng.normal(size=(system.n, 3))).ravel()
+    dinv = np.linalg.inv(blocks[system.diag_pos])
+    ref, k_ref = opt._pcg(A, b, lambda r: np.einsum("nij,nj->ni", dinv, r.reshape(-1, 3)).ravel(),
+                          maxiter=maxiter)  # fmt: skip
+    x, k = kernels.pcg_bsr3(system.indptr.astype(np.int64), system.indices.astype(np.int64),
+                            blocks, b, dinv, opt.CG_RTOL, maxiter)  # fmt: skip
+    assert k == k_ref and k > 3
+    assert np.array_equal(x, ref)
+    assert np.array_equal(kernels.bsr_matvec3(system.indptr.astype(np.int64),
+                          system.indices.astype(np.int64), blocks, b), A @ b)  # fmt: skip
