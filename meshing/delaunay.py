@@ -1,7 +1,13 @@
 """Delaunay tetrahedralization behind one interface.
 
 The self-organization retriangulates its point set many times; every caller goes through
-:func:`delaunay`, so a faster backend can replace Qhull in one place.
+:func:`delaunay`. Two backends, equal on points in general position: ``"qhull"`` (scipy's,
+the default) and ``"bowyer-watson"`` (:mod:`meshing.bowyer_watson`, incremental insertion with
+exact predicates, about three times faster per call on the self-organization's point sets).
+Bowyer-Watson is not the default yet: any change of the Delaunay step re-draws the
+self-organization's trajectory (which of the non-unique triangulations of the seed lattice,
+and the order of the tets), and on that draw D6's organized boundary misses the surface by
+0.159 h (bound 0.15 h); see DEVELOPERS.md.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from meshing._typing import FloatArray, IntArray
+from meshing.bowyer_watson import tetrahedralize
 from meshing.kernels import edge_list as _edge_list
 from meshing.kernels import face_neighbors, sub_neighbors
 from meshing.kernels import signed_volumes6 as _signed_volumes6
@@ -45,16 +52,37 @@ def _signed_volumes6_numpy(points: FloatArray, tets: IntArray) -> FloatArray:
     return np.einsum("ij,ij->i", a, np.cross(b, c))
 
 
-def delaunay(points: FloatArray, min_volume: float = 0.0, neighbors: bool = False):
+BACKENDS = ("bowyer-watson", "qhull")
+BACKEND = "qhull"
+"""The backend :func:`delaunay` uses when the caller names none."""
+
+
+def delaunay(
+    points: FloatArray,
+    min_volume: float = 0.0,
+    neighbors: bool = False,
+    backend: str | None = None,
+):
     """Delaunay tetrahedra of ``points``, positively oriented, degenerate ones dropped.
 
     points : (n, 3) float
     min_volume : tets with ``|6 V| <= min_volume`` are dropped (pass e.g. ``1e-12 * h**3``)
-    neighbors : also return the face adjacency (Qhull's, free)
+    neighbors : also return the face adjacency (free with both backends)
+    backend : one of :data:`BACKENDS`; None: :data:`BACKEND`
     returns : (m, 4) int64 with ``signed_volumes6 > min_volume``; with ``neighbors``, also
               (m, 4) int64, the tet across the face opposite local vertex f (-1: none, or a
               dropped degenerate tet)
     """
+    backend = BACKEND if backend is None else backend
+    if backend == "bowyer-watson":
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        tets, nbr = tetrahedralize(points)
+        keep = signed_volumes6(points, tets) > min_volume
+        if keep.all():
+            return (tets, nbr) if neighbors else tets
+        return (tets[keep], sub_neighbors(nbr, keep)) if neighbors else tets[keep]
+    if backend != "qhull":
+        raise ValueError(f"unknown Delaunay backend {backend!r}; expected one of {BACKENDS}")
     tri = Delaunay(points, qhull_options="Qbb Qc Qz Q12")
     tets = np.ascontiguousarray(tri.simplices, dtype=np.int64)
     vol6 = signed_volumes6(points, tets)

@@ -767,6 +767,10 @@ FLIP_FLOOR = 15.0
 """Before the optimization, interior edges of tets whose quality (min dihedral, 180 - max
 dihedral) is below this many degrees are removed when that improves the worst tet around them
 (:func:`meshing.flips.remove_edges`)."""
+FINAL_FLIP_FLOOR = 20.0
+"""After the last iteration, interior edges of tets of quality below this are removed where
+that raises the worst quality around them: a sliver the moves left at 15-18 degrees is often
+two edge removals from 22 (D5 and D7 with jittered seeds)."""
 
 SNAP_KEEP_VOLUME = 0.05
 """A snap may not shrink a tet below this share of its volume: three vertices of one tet
@@ -1020,6 +1024,21 @@ this many ``M f`` from the midpoint (the tolerance of the boundary mending,
 by 0.104 h at its midpoint, once its ends sit exactly on the rim."""
 
 
+CHORD_MIN_DEG = 10.0
+"""A chord is not split when a tet of the split would have a dihedral angle below this and
+below the worst of the ring it replaces: where the crease runs through a boundary triangle with
+three crease vertices, the split makes a tet of three nearly collinear crease vertices that no
+move along the crease can open (D4, seed 0: 10.1 degrees before, 3.5 after optimizing)."""
+
+
+def _min_dihedral_of(X: FloatArray) -> float:
+    """Smallest dihedral angle in degrees of the tets with corners ``X`` (r, 4, 3)."""
+    from meshing.quality import dihedral_angles
+
+    r = X.shape[0]
+    return float(dihedral_angles(X.reshape(-1, 3), np.arange(4 * r).reshape(r, 4)).min())
+
+
 def split_crease_chords(
     points: FloatArray,
     tets: np.ndarray,
@@ -1039,7 +1058,8 @@ def split_crease_chords(
     the chord is cut in two through it (``b -> q`` and ``a -> q``). A chord is split only when
     that point lies in the middle half of it, no farther from the midpoint than a quarter of
     its length (the ends are on one branch of the crease), when every new tet keeps at least
-    1 % of its parent's volume, and when none of its tets was cut by another chord in the same
+    1 % of its parent's volume and a dihedral angle of :data:`CHORD_MIN_DEG` (or the ring's
+    worst), and when none of its tets was cut by another chord in the same
     pass, the farthest chords first.
 
     points : (n, 3); tets : (m, 4) positively oriented; faces : (k, 3) outward boundary faces;
@@ -1097,6 +1117,10 @@ def split_crease_chords(
             t2[t2 == a[c]] = q
             v_old = _volumes6_of(X0)
             if (np.minimum(_volumes6_of(X1), _volumes6_of(X2)) <= 0.01 * v_old).any():
+                continue
+            if _min_dihedral_of(np.concatenate([X1, X2])) < min(
+                CHORD_MIN_DEG, _min_dihedral_of(X0)
+            ):
                 continue
             used[ring] = True
             drop.append(ring)
@@ -1862,6 +1886,10 @@ def optimize_mesh(
                 reason = "converged"
                 break
 
+    flipped_after = FlipStats()
+    if collapse:
+        # the moves are done: the interior edges of the tets they left worst, if that helps
+        tets = remove_edges(Z, tets, FINAL_FLIP_FLOOR, stats=flipped_after)
     s = targets(Z)
     vol6 = _signed_volumes6(Z, tets)
     inverted_after = int(np.count_nonzero(vol6 <= 0))
@@ -1889,6 +1917,7 @@ def optimize_mesh(
         "chords_split": int(chords),
         "corners_restored": int(restored),
         "edges_removed": dataclasses.asdict(flipped),
+        "edges_removed_after": dataclasses.asdict(flipped_after),
         "reduced_dof": system.ndof,
         "hessians_computed": cache.computed,
         "history": history,

@@ -158,6 +158,13 @@ class Organized:
     sculpt: dict[str, int] = field(default_factory=dict)
 
 
+SEED_JITTER = 0.0
+"""Largest move of a seed point off the lattice, in units of h_min (:func:`initial_points`);
+0 keeps the exact lattice. The Bowyer-Watson backend wants about 1e-6: on the exact lattice
+most of its predicates are exactly zero and fall through to exact arithmetic, which makes the
+first retriangulations of a job 3 to 15 times slower."""
+
+
 def bcc_lattice(lo: FloatArray, hi: FloatArray, spacing: float) -> FloatArray:
     """Body-centred cubic lattice covering the box [lo, hi] (D16).
 
@@ -172,12 +179,19 @@ def initial_points(f, sizing, lo, hi, params: OrganizeParams, rng) -> FloatArray
     """Seed points: BCC at spacing h_min shifted by a random offset within one cell, points
     within 2 eps_b of the boundary or outside removed, the rest kept with probability
     (h_min / h(p))^3 (C3).
+
+    With SEED_JITTER > 0 each point is moved by up to SEED_JITTER h_min: the lattice has
+    cospherical points in every cell, so its Delaunay tetrahedralization is not unique, and the
+    interior of the lattice stays in place for the first iterations; jittered, the points are
+    in general position and a floating-point filter decides every Delaunay predicate.
     """
     h_min = sizing.h_min
     pad = sizing.h_max
     # the seed places the lattice: a random offset within one cell
     shift = rng.random(3) * h_min
     p = bcc_lattice(np.asarray(lo) - pad - shift, np.asarray(hi) + pad, h_min)
+    if SEED_JITTER > 0:
+        p += (rng.random(p.shape) - 0.5) * (2.0 * SEED_JITTER * h_min)
     chunks = []
     for part in np.array_split(p, max(1, len(p) // 200_000)):
         u, g = f.eval(part)

@@ -331,6 +331,15 @@ def test_slip_reaches_a_valid_better_mesh_and_reports_progress(d2, d2_slip):
     info = calls[-1][2]
     assert {"phase", "F", "eps", "min_dihedral", "max_dihedral", "inverted", "tau"} <= set(info)
     assert info["inverted"] == 0
+    # the final edge removal ran: no interior edge of a tet below its floor is left to remove
+    from meshing.flips import FlipStats, remove_edges
+
+    assert st["edges_removed_after"]["tets_before"] == len(res.tets) + (
+        st["edges_removed_after"]["tets_before"] - st["edges_removed_after"]["tets_after"]
+    )
+    again = FlipStats()
+    remove_edges(res.points, res.tets, opt.FINAL_FLIP_FLOOR, stats=again)
+    assert again.removed == 0
     # volume and boundary are kept
     v0, v1 = (
         tet_volumes(result.points, result.tets).sum(),
@@ -490,6 +499,10 @@ def test_chords_that_miss_their_crease_are_split_onto_it(cylinder):
     # each split chord became two tets per tet around it; all positive, the surface still closed
     assert len(tets2) > len(result.tets)
     assert (tet_volumes(Z2, tets2) > 0).all()
+    # and none of the new tets is a sliver worse than CHORD_MIN_DEG and the input's worst
+    new = (tets2 >= n).any(axis=1)
+    floor = min(opt.CHORD_MIN_DEG, dihedral_angles(Z, result.tets).min())
+    assert dihedral_angles(Z2, tets2[new]).min() >= floor
     # the faces returned are the boundary of the new tets
     np.testing.assert_array_equal(
         np.unique(np.sort(faces2, axis=1), axis=0),
