@@ -1025,18 +1025,19 @@ by 0.104 h at its midpoint, once its ends sit exactly on the rim."""
 
 
 CHORD_MIN_DEG = 10.0
-"""A chord is not split when a tet of the split would have a dihedral angle below this and
-below the worst of the ring it replaces: where the crease runs through a boundary triangle with
-three crease vertices, the split makes a tet of three nearly collinear crease vertices that no
-move along the crease can open (D4, seed 0: 10.1 degrees before, 3.5 after optimizing)."""
+"""A chord is not split when a new tet would hold three crease vertices (the new one and two
+more) and have a dihedral angle below this: where the crease runs through a boundary triangle
+of three crease vertices, the split leaves them nearly collinear in one tet, which no move
+along the crease opens (D4 with a jittered seed: 10.1 degrees before, 3.5 after). Slivers of
+the split with fewer crease vertices are left to the optimizer (D3: 0.9 degrees, fixed)."""
 
 
-def _min_dihedral_of(X: FloatArray) -> float:
-    """Smallest dihedral angle in degrees of the tets with corners ``X`` (r, 4, 3)."""
+def _min_dihedrals(X: FloatArray) -> FloatArray:
+    """Smallest dihedral angle in degrees of each tet with corners ``X`` (r, 4, 3); (r,)."""
     from meshing.quality import dihedral_angles
 
     r = X.shape[0]
-    return float(dihedral_angles(X.reshape(-1, 3), np.arange(4 * r).reshape(r, 4)).min())
+    return dihedral_angles(X.reshape(-1, 3), np.arange(4 * r).reshape(r, 4)).min(axis=1)
 
 
 def split_crease_chords(
@@ -1058,8 +1059,8 @@ def split_crease_chords(
     the chord is cut in two through it (``b -> q`` and ``a -> q``). A chord is split only when
     that point lies in the middle half of it, no farther from the midpoint than a quarter of
     its length (the ends are on one branch of the crease), when every new tet keeps at least
-    1 % of its parent's volume and a dihedral angle of :data:`CHORD_MIN_DEG` (or the ring's
-    worst), and when none of its tets was cut by another chord in the same
+    1 % of its parent's volume and none with three crease vertices is a sliver
+    (:data:`CHORD_MIN_DEG`), and when none of its tets was cut by another chord in the same
     pass, the farthest chords first.
 
     points : (n, 3); tets : (m, 4) positively oriented; faces : (k, 3) outward boundary faces;
@@ -1118,9 +1119,13 @@ def split_crease_chords(
             v_old = _volumes6_of(X0)
             if (np.minimum(_volumes6_of(X1), _volumes6_of(X2)) <= 0.01 * v_old).any():
                 continue
-            if _min_dihedral_of(np.concatenate([X1, X2])) < min(
-                CHORD_MIN_DEG, _min_dihedral_of(X0)
-            ):
+            # a sliver with three crease vertices (q and two more) is locked: refuse the split
+            held = np.concatenate([t1, t2])
+            held = np.where(held == q, 2, cons.nref[np.minimum(held, n - 1)]) >= 2
+            locked = (held.sum(axis=1) >= 3) & (
+                _min_dihedrals(np.concatenate([X1, X2])) < CHORD_MIN_DEG
+            )
+            if locked.any():
                 continue
             used[ring] = True
             drop.append(ring)

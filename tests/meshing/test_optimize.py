@@ -477,7 +477,7 @@ def _rim_chords(Z, faces, cons):
     return np.hypot(r - 0.3, np.abs(mid[:, 2]) - 0.3), e
 
 
-def test_chords_that_miss_their_crease_are_split_onto_it(cylinder):
+def test_chords_that_miss_their_crease_are_split_onto_it(cylinder, monkeypatch):
     result, f, Z, cons, size = cylinder
     from meshing.quality import boundary_faces, surface_check
 
@@ -499,10 +499,15 @@ def test_chords_that_miss_their_crease_are_split_onto_it(cylinder):
     # each split chord became two tets per tet around it; all positive, the surface still closed
     assert len(tets2) > len(result.tets)
     assert (tet_volumes(Z2, tets2) > 0).all()
-    # and none of the new tets is a sliver worse than CHORD_MIN_DEG and the input's worst
-    new = (tets2 >= n).any(axis=1)
-    floor = min(opt.CHORD_MIN_DEG, dihedral_angles(Z, result.tets).min())
-    assert dihedral_angles(Z2, tets2[new]).min() >= floor
+    # no new tet with three crease vertices is a sliver (no crease move could open it); the
+    # others are the optimizer's: here no split makes one, so no floor refuses any
+    new = tets2[(tets2 >= n).any(axis=1)]
+    three = (cons2.nref[new] >= 2).sum(axis=1) >= 3
+    assert (dihedral_angles(Z2, new[three]).min(axis=1, initial=90.0) >= opt.CHORD_MIN_DEG).all()
+    assert dihedral_angles(Z2, new[~three]).min() < 90.0
+    monkeypatch.setattr(opt, "CHORD_MIN_DEG", 90.0)
+    *_, k90 = opt.split_crease_chords(Z, result.tets, result.faces, cons, f, size, delta, tol=tol)
+    assert k90 == k
     # the faces returned are the boundary of the new tets
     np.testing.assert_array_equal(
         np.unique(np.sort(faces2, axis=1), axis=0),
