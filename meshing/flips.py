@@ -134,6 +134,7 @@ def remove_edges(
     max_ring: int = MAX_RING,
     max_rounds: int = 4,
     stats: FlipStats | None = None,
+    max_dihedral: float | None = None,
 ) -> IntArray:
     """Remove interior edges of tets whose quality is below ``floor`` degrees when that raises
     the worst quality around the edge.
@@ -141,6 +142,9 @@ def remove_edges(
     points : (n, 3) float
     tets : (m, 4) int, positively oriented
     floor : quality (:func:`tet_quality`, degrees) below which a tet is worked on
+    max_dihedral : if given, a removal whose new tets have a dihedral angle above this (and
+                   above the largest of the tets they replace) is not made: the quality
+                   ``min(min, 180 - max)`` would trade a small angle for a large one
     returns : (m', 4) int, the new tets (positively oriented; the boundary faces unchanged)
     """
     stats = stats if stats is not None else FlipStats()
@@ -182,14 +186,19 @@ def remove_edges(
                 score, tris = best_triangulation(points, p, q, ring)
                 old = float(qual[ring_t].min())
                 if score - old > best_gain:
-                    best_gain, best_move = score - old, (p, q, ring_t, tris)
+                    new = _ring_tets(p, q, tris)
+                    if max_dihedral is not None:
+                        dmax_new = dihedral_extremes(points, new)[1].max()
+                        dmax_old = dihedral_extremes(points, tets[ring_t])[1].max()
+                        if dmax_new > max(max_dihedral, dmax_old):
+                            continue
+                    best_gain, best_move = score - old, (ring_t, new)
             if best_move is None:
                 continue
-            p, q, ring_t, tris = best_move
-            new = [[i, k, j, p] for i, j, k in tris] + [[i, j, k, q] for i, j, k in tris]
+            ring_t, new = best_move
             alive[ring_t] = False
             touched[ring_t] = True
-            added.append(np.array(new, dtype=np.int64))
+            added.append(new)
             done += 1
         if done == 0:
             break
@@ -197,6 +206,12 @@ def remove_edges(
         tets = np.concatenate([tets[alive], *added])
     stats.tets_after = len(tets)
     return tets
+
+
+def _ring_tets(p: int, q: int, tris: list) -> IntArray:
+    """The tets of an edge removal: each ring triangle joined to both ends of the edge."""
+    new = [[i, k, j, p] for i, j, k in tris] + [[i, j, k, q] for i, j, k in tris]
+    return np.array(new, dtype=np.int64)
 
 
 def peel_slivers(

@@ -771,6 +771,9 @@ FINAL_FLIP_FLOOR = 20.0
 """After the last iteration, interior edges of tets of quality below this are removed where
 that raises the worst quality around them: a sliver the moves left at 15-18 degrees is often
 two edge removals from 22 (D5 and D7 with jittered seeds)."""
+FINAL_FLIP_MAX_DEG = 150.0
+"""... and none that makes a dihedral angle above this and above the ring's largest: the quality
+counts a 12-degree angle like a 168-degree one, and traded D6's 151 for 160."""
 
 SNAP_KEEP_VOLUME = 0.05
 """A snap may not shrink a tet below this share of its volume: three vertices of one tet
@@ -1894,7 +1897,9 @@ def optimize_mesh(
     flipped_after = FlipStats()
     if collapse:
         # the moves are done: the interior edges of the tets they left worst, if that helps
-        tets = remove_edges(Z, tets, FINAL_FLIP_FLOOR, stats=flipped_after)
+        tets = remove_edges(
+            Z, tets, FINAL_FLIP_FLOOR, stats=flipped_after, max_dihedral=FINAL_FLIP_MAX_DEG
+        )
     s = targets(Z)
     vol6 = _signed_volumes6(Z, tets)
     inverted_after = int(np.count_nonzero(vol6 <= 0))

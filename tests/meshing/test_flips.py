@@ -94,6 +94,30 @@ def test_remove_edges_keeps_a_delaunay_mesh_valid_and_its_boundary():
     assert tet_quality(points, out).min() >= tet_quality(points, tets).min()
 
 
+def test_remove_edges_with_a_max_dihedral_does_not_trade_a_small_angle_for_a_large_one():
+    from meshing.sculpt import dihedral_extremes
+
+    rng = np.random.default_rng(7)
+    points = rng.random((400, 3))
+    tets = delaunay(points)
+
+    def added_and_removed(out):
+        a, b = {tuple(sorted(t)) for t in out}, {tuple(sorted(t)) for t in tets}
+        new = np.array([t for t in out if tuple(sorted(t)) not in b])
+        gone = np.array([t for t in tets if tuple(sorted(t)) not in a])
+        return dihedral_extremes(points, new)[1].max(), dihedral_extremes(points, gone)[1].max()
+
+    free = remove_edges(points, tets, floor=30.0)
+    new_max, _ = added_and_removed(free)
+    assert new_max > 150.0  # unconstrained, some removal makes an angle above 150
+    stats = FlipStats()
+    held = remove_edges(points, tets, floor=30.0, max_dihedral=150.0, stats=stats)
+    assert stats.removed > 0
+    new_max, gone_max = added_and_removed(held)
+    assert new_max <= max(150.0, gone_max)
+    assert (signed_volumes6(points, held) > 0).all() and faces_set(held) == faces_set(tets)
+
+
 def valley_with_filler():
     """Two tets under a valley along the edge a-c, and the flat tet that fills the valley."""
     a, c = [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]
