@@ -83,8 +83,11 @@ def machine() -> str:
     )
 
 
-def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
-    """Mesh one case in this process and return its figures (called in a child process)."""
+def run_one(case: str, bench_dir: Path, ref: dict, seed: int | None = None) -> dict:
+    """Mesh one case in this process and return its figures (called in a child process).
+
+    seed : the job's ``options.seed`` instead of the case file's (``bench/seeds.py``)
+    """
     import resource
 
     import numpy as np
@@ -93,6 +96,8 @@ def run_one(case: str, bench_dir: Path, ref: dict) -> dict:
     from meshing.compile import compile_domain
 
     job = json.loads((bench_dir / f"{case}.json").read_text())
+    if seed is not None:
+        job.setdefault("options", {})["seed"] = seed
     t0 = time.perf_counter()
     result = generate(job)
     wall = time.perf_counter() - t0
@@ -377,10 +382,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bench-dir", type=Path, default=DEFAULT_BENCH)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "RESULTS.md")
     ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--seed", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     ref = reference_table(args.bench_dir)
     if args.one:
-        row = run_one(args.one, args.bench_dir, ref[args.one])
+        row = run_one(args.one, args.bench_dir, ref[args.one], seed=args.seed)
         sys.stdout.write(json.dumps(row) + "\n")
         return 0
     cases = args.cases or sorted(p.stem for p in args.bench_dir.glob("D*.json"))

@@ -53,7 +53,7 @@ def _signed_volumes6_numpy(points: FloatArray, tets: IntArray) -> FloatArray:
 
 
 BACKENDS = ("bowyer-watson", "qhull")
-BACKEND = "qhull"
+BACKEND = "bowyer-watson"
 """The backend :func:`delaunay` uses when the caller names none."""
 
 

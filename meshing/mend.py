@@ -277,6 +277,9 @@ class CollapseStats:
     """the boundary would not stay a closed 2-manifold of the same Euler characteristic"""
     refused_distance: int = 0
     """a new boundary face would stand off the surface"""
+    reversed: int = 0
+    """of the collapses, those of equal-rank ends made the other way round (the first way would
+    have inverted a tet)"""
     rounds: int = 0
 
 
@@ -338,7 +341,7 @@ def collapse_pinned_edges(
     size: Callable[[FloatArray], FloatArray],
     tol: float = COLLAPSE_REL,
     face_tol: float = 0.08,
-    max_rounds: int = 4,
+    max_rounds: int = 8,
     stats: CollapseStats | None = None,
 ) -> tuple[FloatArray, IntArray, IntArray]:
     """Collapse short edges the optimizer cannot lengthen.
@@ -347,8 +350,9 @@ def collapse_pinned_edges(
     all, so a boundary vertex that sits a fraction of ``h`` from it (twins pulled into a corner
     or onto one crease) leaves needles and slivers that no move repairs. Such an edge
     ``(a, b)``, shorter than ``tol * M f`` with both ends on the boundary, is collapsed into its
-    end of higher rank (of equal ranks, into the first): the tets around both are dropped
-    and ``a`` is replaced by ``b`` in the others. A collapse is refused when a changed tet would
+    end of higher rank (of equal ranks, into the first, or into the second when the first way
+    would invert a tet): the tets around both are dropped and the end that goes is replaced by
+    the other in the rest. A collapse is refused when a changed tet would
     not keep a positive volume, when two tets would coincide, when the boundary would stop
     being a closed 2-manifold with the same Euler characteristic, or when a new boundary face
     would lie farther than ``face_tol * M f`` from ``u = 0`` (and farther than the faces it
@@ -395,16 +399,21 @@ def collapse_pinned_edges(
         drop = np.zeros(len(tets), dtype=bool)
         new_tets = tets.copy()
         done = 0
-        for g, s in zip(gone.tolist(), stay.tolist(), strict=True):
-            sg, ss = star(g), star(s)
+        equal = (rank[a[idx]] == rank[b[idx]]).tolist()
+        for g0, s0, eq in zip(gone.tolist(), stay.tolist(), equal, strict=True):
             # collapses in one round touch disjoint stars
-            if locked[tets[sg]].any() or locked[tets[ss]].any():
+            if locked[tets[star(g0)]].any() or locked[tets[star(s0)]].any():
                 continue
-            has_s = (tets[sg] == s).any(axis=1)
-            both, moved = sg[has_s], sg[~has_s]
-            cand = tets[moved].copy()
-            cand[cand == g] = s
-            if (signed_volumes6(points, cand) <= 0).any():
+            # of equal ranks either end may go: the other way round when the first inverts a tet
+            for g, s in ((g0, s0), (s0, g0)) if eq else ((g0, s0),):
+                sg, ss = star(g), star(s)
+                has_s = (tets[sg] == s).any(axis=1)
+                both, moved = sg[has_s], sg[~has_s]
+                cand = tets[moved].copy()
+                cand[cand == g] = s
+                if not (signed_volumes6(points, cand) <= 0).any():
+                    break
+            else:
                 stats.refused_volume += 1
                 continue
             fg, fs = bfaces[bstar(g)], bfaces[bstar(s)]
@@ -421,6 +430,7 @@ def collapse_pinned_edges(
                         stats.refused_distance += 1
                         continue
             new_tets[moved] = cand
+            stats.reversed += int(g != g0)
             drop[both] = True
             locked[tets[sg]] = True
             locked[tets[ss]] = True

@@ -546,8 +546,12 @@ _SEARCH_REL = 0.5
 _MATCH_COS = 0.5
 """A piece at a new point is the vertex's piece if it has the same leaf and normals within 60°."""
 
-_PARALLEL_COS = np.cos(np.radians(10.0))
-"""Pieces whose normals are within 10° count as one surface (tangent contact, not a crease)."""
+_PARALLEL_COS = np.cos(np.radians(15.0))
+"""Pieces whose normals are within 15° count as one surface (tangent contact, not a crease).
+D4's ridges fade into its tips, where both ellipsoids have the same tangent plane: with 10°,
+the ridge vertices next to a tip were held on ridges that barely turn and left tets of 11.9 and
+15.6 degrees there on two of five seeds; with 15° the four seeds measured gave 22.5-24.8 degrees
+and higher sharp-edge recovery (20° lost recovery on one seed)."""
 
 
 def _unit(v: FloatArray) -> FloatArray:
@@ -767,10 +771,18 @@ FLIP_FLOOR = 15.0
 """Before the optimization, interior edges of tets whose quality (min dihedral, 180 - max
 dihedral) is below this many degrees are removed when that improves the worst tet around them
 (:func:`meshing.flips.remove_edges`)."""
-FINAL_FLIP_FLOOR = 20.0
+PEEL_CUT_REL = 0.08
+"""A boundary sliver that caps a sharp edge is peeled only when that cuts the edge by at most
+this many ``M f`` (:func:`meshing.flips.peel_slivers`): measured cuts were 0.04-0.05 M f on D5's
+spiral ridges, where the kept caps stayed slivers (13.4 -> 5.6 and 24.5 -> 8.8 degrees on seeds
+2 and 3), and 0.14 M f on D7's plate rim on seed 3, where the peel lost 15 referee points."""
+
+FINAL_FLIP_FLOOR = 30.0
 """After the last iteration, interior edges of tets of quality below this are removed where
 that raises the worst quality around them: a sliver the moves left at 15-18 degrees is often
-two edge removals from 22 (D5 and D7 with jittered seeds)."""
+two edge removals from 22 (D5 and D7 with jittered seeds). 30 (not 20) also takes the tets
+whose quality is set by a large angle, 180 - 150: D7 on seed 4 went from 150.0 to 145.7
+degrees."""
 FINAL_FLIP_MAX_DEG = 150.0
 """... and none that makes a dihedral angle above this and above the ring's largest: the quality
 counts a 12-degree angle like a 168-degree one, and traded D6's 151 for 160."""
@@ -1771,7 +1783,8 @@ def optimize_mesh(
         if boundary == "slip":
             # slivers of four surface points: what a crack filler left that no flip repairs
             m_before = tets.shape[0]
-            tets = peel_slivers(Z, tets, FLIP_FLOOR, bmask, stats=flipped)
+            cut = PEEL_CUT_REL * float(np.median(size_v))
+            tets = peel_slivers(Z, tets, FLIP_FLOOR, bmask, stats=flipped, sharp_cut=cut)
             if tets.shape[0] < m_before:
                 faces, _ = boundary_vertices(tets, None, n)
         m = tets.shape[0]

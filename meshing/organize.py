@@ -75,9 +75,15 @@ class OrganizeParams:
     refine: bool = True
     """When the loop would stop, add vertices where the true surface is farther than
     refine_tol * M f from the boundary (cut-off edges and corners, chords of narrow holes)
-    and go on for relax_iterations more iterations (once)."""
+    and go on for relax_iterations more iterations (up to refine_passes times)."""
     refine_tol: float = 0.08
     relax_iterations: int = 20
+    refine_passes: int = 2
+    """How many times refine-and-relax may run: the relaxation after a refinement can cut a
+    corner or an edge off again (measured on re-drawn seeds: D3, D5, D6 and D7 up to 0.19 h)."""
+    final_refine_passes: int = 4
+    """After the final rounds, how many times the refinement may insert the surface points
+    the boundary still misses by more than refine_tol M f and redo the final rounds (0: off)."""
     mend_tol: float = 0.08
     """Final rounds: boundary faces farther than mend_tol * M f from u = 0 are mended by
     adding the inside tet across them or removing them (:mod:`meshing.mend`; 0: off)."""
@@ -153,12 +159,14 @@ class Organized:
     stop: str = "max_iterations"
     refined: int = 0
     snapped: int = 0
+    final_refined: int = 0
+    """Of refined and snapped, the vertices added or moved after the final rounds."""
     criteria: list[Criteria] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     sculpt: dict[str, int] = field(default_factory=dict)
 
 
-SEED_JITTER = 0.0
+SEED_JITTER = 1e-6
 """Largest move of a seed point off the lattice, in units of h_min (:func:`initial_points`);
 0 keeps the exact lattice. The Bowyer-Watson backend wants about 1e-6: on the exact lattice
 most of its predicates are exactly zero and fall through to exact arithmetic, which makes the
@@ -296,6 +304,7 @@ def organize(
     stop = "max_iterations"
     best_failures, best_at, P_best = None, 0, None
     refined, snapped, relax_until, relax_verdict, relax_best = 0, 0, None, None, None
+    relax_passes = 1
     criteria: list[Criteria] = []
     sstats = SculptStats()
     P_tri: FloatArray | None = None
@@ -396,9 +405,30 @@ def organize(
                         )
                     continue
         if relax_until is not None and k >= relax_until:
-            converged, stop = relax_verdict == "criteria", relax_verdict
             if relax_best is not None:
                 P = relax_best[1]
+            if relax_passes < params.refine_passes:
+                # the relaxation can cut a corner or an edge off again: refine once more
+                new, snap_idx, snap_x = _surface_refinement(
+                    P, f, size, eps_hat, sizing, params, sstats
+                )
+                if len(new) or len(snap_idx):
+                    P = P.copy()
+                    P[snap_idx] = snap_x
+                    P = np.concatenate([P, new])
+                    refined += len(new)
+                    snapped += len(snap_idx)
+                    P_tri, relax_best = None, None
+                    relax_until = k + params.relax_iterations
+                    relax_passes += 1
+                    log.info(
+                        "refinement pass %d: added %d vertices and moved %d onto creases",
+                        relax_passes,
+                        len(new),
+                        len(snap_idx),
+                    )
+                    continue
+            converged, stop = relax_verdict == "criteria", relax_verdict
             break
 
         t0 = time.perf_counter()
@@ -440,50 +470,79 @@ def organize(
 
     if stop == "max_iterations" and relax_until is None and P_best is not None:
         P = P_best  # the cap: go on from the positions that failed the least
+    elif stop == "max_iterations" and relax_best is not None:
+        P = relax_best[1]  # the cap came during a relaxation
 
     mstats = MendStats()
     timings["mend"] = 0.0
-    # Final state: a fresh triangulation of the last positions. Vertices that it exposes
-    # off the surface are projected onto it (or, when deeper than FINAL_DROP M f, dropped),
-    # and the triangulation is redone, until every boundary vertex meets the final tolerance.
-    for attempt in range(params.final_rounds + 1):
-        uv, gv = f.eval(P)
-        sv = size(P)
-        t0 = time.perf_counter()
-        T_all, N_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3, neighbors=True)
-        timings["delaunay"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats, N_all)
-        timings["sculpt"] += time.perf_counter() - t0
-        if params.mend_tol > 0:
+    final_refined = 0
+    # Final state, redone while the boundary still misses the true surface somewhere (up to
+    # final_refine_passes times): the relaxation after the refinement, or the final rounds'
+    # projections and drops, can leave a corner or a stretch of sharp edge cut off by more than
+    # refine_tol M f. The missing crease and surface points are then inserted (or a vertex close
+    # by is moved onto them) and the final rounds are redone; the optimizer settles them in.
+    for fix in range(params.final_refine_passes + 1):
+        # Final state: a fresh triangulation of the last positions. Vertices that it exposes
+        # off the surface are projected onto it (or, when deeper than FINAL_DROP M f, dropped),
+        # and the triangulation is redone, until every boundary vertex meets the final tolerance.
+        for attempt in range(params.final_rounds + 1):
+            uv, gv = f.eval(P)
+            sv = size(P)
             t0 = time.perf_counter()
-            T = mend_boundary(
-                P, T_all, T, f, size, tol=params.mend_tol, stats=mstats, neighbors=N_all
-            )
-            timings["mend"] += time.perf_counter() - t0
-        isb = boundary_face_mask(T, len(P))
-        faces, _ = oriented_boundary_faces(T, isb)
-        bverts = np.unique(faces)
-        gn = np.sqrt(np.einsum("ij,ij->i", gv[bverts], gv[bverts]))
-        off = np.abs(uv[bverts]) / np.maximum(gn, 1e-300) / sv[bverts]
-        move = bverts[off > params.final_tol]
-        twins = np.zeros(0, dtype=np.int64)
-        if attempt < 2 and (params.merge_tol > 0 or params.crease_merge_tol):
-            # early rounds only: the later ones must still be free to repair what a drop exposes
-            crease = np.zeros(len(P), dtype=bool)
-            ev_b = f.eval_active(P[bverts], 0.05 * params.f_scale * sizing.h_min)
-            crease[bverts] = _independent_normals(ev_b.act_g, ev_b.act_leaf >= 0) >= 2
-            twins = near_duplicates(P, sv, params.merge_tol, crease, params.crease_merge_tol)
-        if (len(move) == 0 and len(twins) == 0) or attempt == params.final_rounds:
+            T_all, N_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3, neighbors=True)
+            timings["delaunay"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            T = sculpt(P, T_all, f, size, eps_hat, uv, gv, sv, sstats, N_all)
+            timings["sculpt"] += time.perf_counter() - t0
+            if params.mend_tol > 0:
+                t0 = time.perf_counter()
+                T = mend_boundary(
+                    P, T_all, T, f, size, tol=params.mend_tol, stats=mstats, neighbors=N_all
+                )
+                timings["mend"] += time.perf_counter() - t0
+            isb = boundary_face_mask(T, len(P))
+            faces, _ = oriented_boundary_faces(T, isb)
+            bverts = np.unique(faces)
+            gn = np.sqrt(np.einsum("ij,ij->i", gv[bverts], gv[bverts]))
+            off = np.abs(uv[bverts]) / np.maximum(gn, 1e-300) / sv[bverts]
+            move = bverts[off > params.final_tol]
+            twins = np.zeros(0, dtype=np.int64)
+            if attempt < 2 and (params.merge_tol > 0 or params.crease_merge_tol):
+                # early rounds only: the later ones must still be free to repair what a drop exposes
+                crease = np.zeros(len(P), dtype=bool)
+                ev_b = f.eval_active(P[bverts], 0.05 * params.f_scale * sizing.h_min)
+                crease[bverts] = _independent_normals(ev_b.act_g, ev_b.act_leaf >= 0) >= 2
+                twins = near_duplicates(P, sv, params.merge_tol, crease, params.crease_merge_tol)
+            if (len(move) == 0 and len(twins) == 0) or attempt == params.final_rounds:
+                break
+            drop = move[off[off > params.final_tol] > params.final_drop]
+            move = np.setdiff1d(move, np.union1d(drop, twins))
+            drop = np.union1d(drop, twins)
+            if len(move):
+                P[move], _ = project(f, P[move], sv[move])
+            if len(drop):
+                P = np.delete(P, drop, axis=0)
+                log.info("dropped %d vertices (exposed deep under the surface or twins)", len(drop))
+        if not params.refine or fix == params.final_refine_passes:
             break
-        drop = move[off[off > params.final_tol] > params.final_drop]
-        move = np.setdiff1d(move, np.union1d(drop, twins))
-        drop = np.union1d(drop, twins)
-        if len(move):
-            P[move], _ = project(f, P[move], sv[move])
-        if len(drop):
-            P = np.delete(P, drop, axis=0)
-            log.info("dropped %d vertices (exposed deep under the surface or twins)", len(drop))
+        t0 = time.perf_counter()
+        new, snap_idx, snap_x = _refinement_points(P, faces, f, size, params.refine_tol)
+        timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+        if len(new) == 0 and len(snap_idx) == 0:
+            break
+        log.info(
+            "final pass %d: added %d vertices and moved %d onto creases where the boundary "
+            "misses the surface",
+            fix + 1,
+            len(new),
+            len(snap_idx),
+        )
+        P = P.copy()
+        P[snap_idx] = snap_x
+        P = np.concatenate([P, new])
+        refined += len(new)
+        snapped += len(snap_idx)
+        final_refined += len(new) + len(snap_idx)
     criteria.append(_criteria(k + 1, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target))
 
     # Drop orphans and re-index.
@@ -501,6 +560,7 @@ def organize(
         stop=stop,
         refined=refined,
         snapped=snapped,
+        final_refined=final_refined,
         criteria=criteria,
         timings=timings,
         sculpt={
@@ -522,12 +582,12 @@ largest: two unit normals at angle a give tan(a / 2), so creases sharper than ab
 
 
 def crease_points(
-    f, x: FloatArray, size: FloatArray, iters: int = 12
+    f, x: FloatArray, size: FloatArray, iters: int = 12, reach: float = 0.6
 ) -> tuple[FloatArray, IntArray]:
     """Points where two or three pieces of u meet (a sharp edge or corner), near ``x``.
 
     Gauss-Newton on the active pieces: ``dx = -J^+ u_act`` with ``J`` the gradients of the
-    pieces active within ``0.6 M f`` (up to three, nearly parallel ones dropped by the
+    pieces active within ``reach M f`` (up to three, nearly parallel ones dropped by the
     pseudo-inverse's cut-off), repeated ``iters`` times. A point converges when every active
     piece vanishes within ``1e-3 M f``, at least two independent pieces are active, and it
     moved less than ``M f``.
@@ -535,7 +595,7 @@ def crease_points(
     x : (j, 3); size : (j,) M f; returns : points (j, 3), converged (j,) bool
     """
     x0 = x.copy()
-    delta = 0.6 * float(np.median(size)) if len(size) else 0.0
+    delta = reach * float(np.median(size)) if len(size) else 0.0
     rank = np.zeros(len(x), dtype=np.int64)
     for _ in range(iters):
         ev = f.eval_active(x, delta)
@@ -644,11 +704,13 @@ def _refinement_points(
 ) -> tuple[FloatArray, IntArray, FloatArray]:
     """New surface vertices where the true surface is still far from the boundary mesh.
 
-    Candidates are points of the true surface under the boundary: the crease point (sharp
-    edge or corner, :func:`crease_points`) near each face centroid, and ``V(x)`` for face
-    centroids and boundary-edge midpoints ``x`` off the surface by more than ``tol / 2 M f``.
-    A candidate farther than ``tol * M f`` from every boundary triangle marks a cut-off edge,
-    a missing corner or the chord of a hole under two h wide. Crease points come first, then
+    Candidates are points of the true surface under the boundary: the crease points (sharp
+    edge or corner, :func:`crease_points` within 0.6 and 0.3 M f) near each face centroid, and
+    ``V(x)`` for face centroids and boundary-edge midpoints ``x`` off the surface by more than
+    ``tol / 2 M f``. A candidate farther than ``tol * M f`` from every boundary triangle marks a
+    cut-off edge, a missing corner or the chord of a hole under two h wide; so does ``V(x)``
+    of a face point ``x`` itself off by more than ``tol * M f`` (a face bridging a concave rim,
+    whose surface point lies on another triangle). Crease points come first, then
     the others farthest first; one closer than ``M f / 2`` to a candidate already taken, or
     than ``M f / 4`` to a vertex, is skipped.
 
@@ -670,16 +732,26 @@ def _refinement_points(
     s0 = size(x0)
     gn = np.maximum(np.sqrt(np.einsum("ij,ij->i", g0, g0)), 1e-300)
     off = np.flatnonzero(np.abs(u0) / gn / s0 > 0.5 * tol)
-    xc, good = crease_points(f, cen, s0[: len(faces)])
+    # from each centroid, the crease point within 0.6 M f, and within 0.3 M f: the wider reach
+    # finds corners, the narrower the stretch of edge next to a corner, which the wider one
+    # takes into the corner (D6: a crease cut off by 0.16 h beside a corner that had its vertex)
+    xc6, good6 = crease_points(f, cen, s0[: len(faces)])
+    xc3, good3 = crease_points(f, cen, s0[: len(faces)], reach=0.3)
+    xc, good = np.concatenate([xc6, xc3]), np.concatenate([good6, good3])
     xv, okv = project(f, x0[off], s0[off])
     x = np.concatenate([xc[good], xv[okv]])
-    s = np.concatenate([s0[: len(faces)][good], s0[off][okv]])
+    s = np.concatenate([np.tile(s0[: len(faces)], 2)[good], s0[off][okv]])
     first = np.concatenate([np.ones(int(good.sum()), bool), np.zeros(int(okv.sum()), bool)])
+    # how far the face point that a candidate came from is off the surface (0 for crease points)
+    d_src = np.concatenate([np.zeros(int(good.sum())), (np.abs(u0) / gn / s0)[off][okv]])
     if len(x) == 0:
         return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     d_mesh = _distance_to_triangles(x, P, faces, k=4) / s
-    far = d_mesh > tol
-    x, s, first, d_mesh = x[far], s[far], first[far], d_mesh[far]
+    # a face bridging a concave rim is off by more than tol though its surface point is close
+    # to another triangle (the wall under it): its surface point is taken too
+    far = (d_mesh > tol) | (d_src > tol)
+    x, s, first = x[far], s[far], first[far]
+    d_mesh = np.maximum(d_mesh, d_src)[far]
     if len(x) == 0:
         return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     d_vert, near = cKDTree(P).query(x, k=1)

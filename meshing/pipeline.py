@@ -334,6 +334,7 @@ def generate(
             "stop": org.stop,
             "refined_vertices": org.refined,
             "snapped_vertices": org.snapped,
+            "final_refined_vertices": org.final_refined,
             "eps_hat_halved": org.halved,
             "timings_s": org.timings,
             "sculpt_removed": org.sculpt,

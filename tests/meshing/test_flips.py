@@ -1,6 +1,7 @@
 """Edge removal: rings closed, the best triangulation found, the boundary and volume kept."""
 
 import numpy as np
+import pytest
 
 from meshing.delaunay import delaunay, signed_volumes6
 from meshing.flips import (
@@ -149,3 +150,29 @@ def test_edge_removal_repairs_the_filler_first():
     # the 3-2 flip of the valley edge a-c: two tets through the ridge b-d
     assert len(out) == 2 and all({1, 3, 4} <= set(t) for t in out.tolist())
     assert faces_set(out) == faces_set(tets)
+
+
+def test_peel_leaves_a_cap_on_a_crease():
+    """A thin cap over the convex edge a-b of the body y <= 0, z <= 0: its boundary faces lie on
+    the planes z = 0 and y = 0 and meet at the crease. Removing it would put the interior
+    faces p-q-a and p-q-b on the surface and cut the crease off by about 0.07 (the distance
+    from the crease's midpoint to them), so it stays unless that cut is allowed."""
+    a, b = [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]
+    p, q, w = [0.0, -0.1, 0.0], [0.0, 0.0, -0.1], [0.0, -1.0, -1.0]
+    points = np.array([a, b, p, q, w])
+    tets = np.array([[0, 1, 2, 3], [0, 2, 3, 4], [1, 2, 3, 4]])
+    v = signed_volumes6(points, tets)
+    tets[v < 0] = tets[v < 0][:, [1, 0, 2, 3]]
+    assert tet_quality(points, tets[:1])[0] < 15
+    # w counts as inside: the cap is the one candidate
+    everywhere = np.array([True, True, True, True, False])
+    stats = FlipStats()
+    assert len(peel_slivers(points, tets, 15.0, everywhere, stats=stats)) == 3
+    assert stats.peeled == 0 and stats.kept_sharp == 1
+    # the crease's midpoint (the origin) is 0.01 / |(0.01, 0.1, 0.1)| from the plane p-q-a
+    assert stats.sharp_cut_max == pytest.approx(0.01 / np.sqrt(0.0201))
+    assert len(peel_slivers(points, tets, 15.0, everywhere, sharp_cut=0.07)) == 3
+    # a deeper cut allowed, or no guard: the cap goes
+    for kw in ({"sharp_cut": 0.0706}, {"sharp_angle": None}):
+        out = peel_slivers(points, tets, 15.0, everywhere, **kw)
+        assert (0, 1, 2, 3) not in {tuple(sorted(t)) for t in out.tolist()}

@@ -150,3 +150,29 @@ def test_link_condition_implies_the_boundary_topology_is_kept():
         else:
             refused += 1
     assert passed > 50 and refused > 0
+
+
+def test_collapse_of_twins_on_one_edge_goes_the_other_way_when_the_first_inverts():
+    # two vertices of one cube edge, a fraction of h apart: both rank 2, so either may go; where
+    # taking the first into the second would invert a tet, the second goes into the first
+    rng = np.random.default_rng(0)
+    reversed_runs = 0
+    for _ in range(30):
+        x, d = rng.uniform(-0.8, 0.8), rng.uniform(0.03, 0.2) * H
+        p, _, kept, f = cube_mesh(extra=np.array([[x, 1.0, 1.0], [x + d, 1.0, 1.0]]))
+        n = len(p)
+        rank = np.zeros(n, dtype=np.int64)
+        bverts = np.unique(boundary_faces(kept)[0])
+        rank[bverts] = (np.abs(np.abs(p[bverts]) - 1.0) < 1e-9).sum(axis=1)
+        stats = CollapseStats()
+        q, t, old = collapse_pinned_edges(p, kept, rank, f, size, stats=stats)
+        assert closed_manifold(t, len(q)) == (True, 2)
+        assert (signed_volumes6(q, t) > 0).all()
+        assert abs(signed_volumes6(q, t).sum() / 6 - 8.0) < 1e-9
+        assert stats.collapsed >= 1
+        if stats.reversed:
+            reversed_runs += 1
+            assert stats.refused_volume == 0
+            # a twin went: the two are no longer both there
+            assert not (n - 2 in old and n - 1 in old)
+    assert reversed_runs >= 2

@@ -131,3 +131,39 @@ def test_refinement_moves_a_vertex_next_to_a_cut_edge_onto_it():
     pts = np.concatenate([new, to])
     # everything proposed lies on the edge x = y = 1
     np.testing.assert_allclose(pts[:, :2], 1.0, atol=1e-6)
+
+
+def test_refinement_takes_the_surface_point_under_a_face_bridging_a_concave_edge():
+    """A face from the step z = 0 of an L-shaped body up to its wall x = 0 bridges the concave
+    edge: its centroid is 0.4 M f outside. The surface point under it lies on another triangle
+    of the step, so it is not far from the boundary mesh, yet the face misses the surface: the
+    point is taken all the same (the way D5's spiral rim was bridged on a re-drawn seed)."""
+    from meshing.compile import compile_domain
+    from meshing.quality import _distance_to_triangles
+    from meshing.spec import parse_job
+
+    job = parse_job(
+        {
+            "version": 1,
+            "domain": {
+                "type": "difference",
+                "children": [
+                    {"type": "box", "center": [0, 0, 0], "size": [2, 2, 2]},
+                    {"type": "box", "center": [1, 0, 1], "size": [2, 4, 2]},
+                ],
+            },
+            "sizing": {"h": 0.4},
+        }
+    )
+    f = compile_domain(job.domain)
+    p = np.array(
+        [[0.6, 0, 0], [0, 0, 0.6], [0.6, 0.6, 0], [0.1, -0.4, 0], [1.0, -0.4, 0], [0.6, 0.8, 0]]
+    )
+    faces = np.array([[0, 1, 2], [3, 4, 5]])  # the bridge, and a triangle of the step under it
+    new, snap, _ = _refinement_points(p, faces, f, lambda x: np.full(len(x), 0.5), 0.08)
+    assert len(snap) == 0
+    np.testing.assert_allclose(f(new), 0.0, atol=1e-9)
+    under = np.flatnonzero(np.linalg.norm(new - [0.4, 0.2, 0.0], axis=1) < 1e-9)
+    assert len(under) == 1  # the centroid (0.4, 0.2, 0.2) projected onto the step
+    # it lies on the step's triangle: the distance to the mesh alone would not have taken it
+    assert _distance_to_triangles(new[under], p, faces, k=2)[0] < 0.08 * 0.5
