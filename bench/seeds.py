@@ -30,7 +30,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import run as bench_run  # noqa: E402  (bench/ is no package)
+import compare as bench_compare  # noqa: E402  (bench/ is no package)
+import run as bench_run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- seeds:start -->", "<!-- seeds:end -->"
@@ -123,14 +124,7 @@ def section(rows: list[dict], seeds: list[int], jobs: int) -> list[str]:
 
 def write_section(lines: list[str], out: Path) -> None:
     """Put the section into ``out``, replacing an earlier one."""
-    block = "\n".join(lines)
-    text = out.read_text() if out.exists() else ""
-    if START in text and END in text:
-        head, rest = text.split(START, 1)
-        text = head + block + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + block + "\n"
-    out.write_text(text)
+    bench_compare.write_section(out, "seeds", "\n".join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:
