@@ -72,7 +72,11 @@ def start_serve(env: dict[str, str], port: int, workers: int = 2, host: str = "1
     return subprocess.Popen(cmd, env=env, cwd=ROOT)
 
 
-def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 60, workers: bool = True):
+def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 240, workers: bool = True):
+    """Wait for ``/readyz`` (``/healthz`` without workers). On a fresh install the workers'
+    warm-up compiles every numba kernel before the cache exists: 56 s on 2 cores in a fresh
+    clone and venv, with the Bowyer-Watson backend's kernels among them (the 60 s this waited
+    before was too short for that first start)."""
     deadline = time.monotonic() + timeout
     path = "/readyz" if workers else "/healthz"
     while time.monotonic() < deadline:
