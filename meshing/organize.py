@@ -384,9 +384,7 @@ def organize(
                         converged, stop = verdict == "criteria", verdict
                         break
                     # vertices where the surface is still missed; let them settle in
-                    P = P.copy()
-                    P[snap_idx] = snap_x
-                    P = np.concatenate([P, new])
+                    P = _apply_refinement(P, new, snap_idx, snap_x)
                     refined += len(new)
                     snapped += len(snap_idx)
                     P_tri = None
@@ -413,9 +411,7 @@ def organize(
                     P, f, size, eps_hat, sizing, params, sstats
                 )
                 if len(new) or len(snap_idx):
-                    P = P.copy()
-                    P[snap_idx] = snap_x
-                    P = np.concatenate([P, new])
+                    P = _apply_refinement(P, new, snap_idx, snap_x)
                     refined += len(new)
                     snapped += len(snap_idx)
                     P_tri, relax_best = None, None
@@ -537,9 +533,7 @@ def organize(
             len(new),
             len(snap_idx),
         )
-        P = P.copy()
-        P[snap_idx] = snap_x
-        P = np.concatenate([P, new])
+        P = _apply_refinement(P, new, snap_idx, snap_x)
         refined += len(new)
         snapped += len(snap_idx)
         final_refined += len(new) + len(snap_idx)
@@ -693,6 +687,19 @@ def _surface_refinement(P, f, size, eps_hat, sizing, params, sstats):
     )
     faces, _ = oriented_boundary_faces(T, boundary_face_mask(T, len(P)))
     return _refinement_points(P, faces, f, size, params.refine_tol)
+
+
+def _apply_refinement(
+    P: FloatArray, new: FloatArray, snap_idx: IntArray, snap_x: FloatArray
+) -> FloatArray:
+    """What :func:`_refinement_points` proposed, done on a copy of ``P``: the vertices
+    ``snap_idx`` moved to ``snap_x`` (onto their creases), the points ``new`` appended.
+
+    returns : (n + len(new), 3)
+    """
+    P = P.copy()
+    P[snap_idx] = snap_x
+    return np.concatenate([P, new])
 
 
 def _refinement_points(
