@@ -240,51 +240,48 @@ def unique_edges(tets: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarra
 
 @nb.njit(**_JIT)
 def edge_list(tets: np.ndarray, n_points: int) -> np.ndarray:
-    """The edges of :func:`unique_edges` without the inverse, faster: each vertex's larger
-    neighbours collected from its tets (a vertex-to-tet index) and sorted.
+    """The edges of :func:`unique_edges` without the inverse, faster: the ``6 m`` tet edges
+    counting-sorted by their smaller end, then each vertex's larger ends deduplicated (a
+    marker per vertex) and insertion-sorted in place (a vertex has a dozen or two).
 
     returns : (e, 2) int64, in lexicographic order
     """
     m = tets.shape[0]
-    start = np.zeros(n_points + 1, dtype=np.int64)
+    count = np.zeros(n_points + 1, dtype=np.int64)
     for t in range(m):
-        for k in range(4):
-            start[tets[t, k] + 1] += 1
+        for j in range(6):
+            a = tets[t, _EDGE[j, 0]]
+            b = tets[t, _EDGE[j, 1]]
+            count[min(a, b) + 1] += 1
     for v in range(n_points):
-        start[v + 1] += start[v]
-    fill = start[:-1].copy()
-    vt = np.empty(4 * m, dtype=np.int64)
+        count[v + 1] += count[v]
+    fill = count[:-1].copy()
+    bucket_hi = np.empty(6 * m, dtype=np.int64)
     for t in range(m):
-        for k in range(4):
-            v = tets[t, k]
-            vt[fill[v]] = t
-            fill[v] += 1
+        for j in range(6):
+            a = tets[t, _EDGE[j, 0]]
+            b = tets[t, _EDGE[j, 1]]
+            if a > b:
+                a, b = b, a
+            bucket_hi[fill[a]] = b
+            fill[a] += 1
     seen = np.full(n_points, -1, dtype=np.int64)
-    ends = np.empty(64, dtype=np.int64)
     edges = np.empty((6 * m, 2), dtype=np.int64)
     ne = 0
     for a in range(n_points):
-        k = 0
-        for s in range(start[a], start[a + 1]):
-            t = vt[s]
-            for q in range(4):
-                b = tets[t, q]
-                if b > a and seen[b] != a:
-                    seen[b] = a
-                    if k == ends.shape[0]:
-                        grown = np.empty(2 * k, dtype=np.int64)
-                        grown[:k] = ends
-                        ends = grown
-                    i = k
-                    while i > 0 and ends[i - 1] > b:
-                        ends[i] = ends[i - 1]
-                        i -= 1
-                    ends[i] = b
-                    k += 1
-        for j in range(k):
-            edges[ne + j, 0] = a
-            edges[ne + j, 1] = ends[j]
-        ne += k
+        k0 = ne
+        for s in range(count[a], count[a + 1]):
+            b = bucket_hi[s]
+            if seen[b] != a:
+                seen[b] = a
+                i = ne
+                while i > k0 and edges[i - 1, 1] > b:
+                    edges[i, 1] = edges[i - 1, 1]
+                    i -= 1
+                edges[i, 1] = b
+                ne += 1
+        for i in range(k0, ne):
+            edges[i, 0] = a
     return edges[:ne].copy()
 
 
