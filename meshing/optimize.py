@@ -46,6 +46,7 @@ from meshing import kernels as _kernels
 from meshing._typing import FloatArray
 from meshing.flips import FlipStats, peel_slivers, remove_edges
 from meshing.mend import CollapseStats, Stars, collapse_pinned_edges
+from meshing.parallel import map_rows
 
 THETA = 0.8
 """Weight of the volume term mu in phi (C9)."""
@@ -412,9 +413,10 @@ def element_derivatives(
     if hessian == "psd":
         # LAPACK's SVD and 3 x 3 eigh as in the reference, everything around them in numba
         m = X.shape[0]
-        U, sig, Vt = np.linalg.svd(_kernels.tet_jacobians(X, s, _BREF))
+        # batched LAPACK, one matrix at a time: blocks on both cores give the same bits
+        U, sig, Vt = map_rows(np.linalg.svd, _kernels.tet_jacobians(X, s, _BREF))
         U, V, sig, K, lam = _kernels.tet_scaling_systems(U, sig, Vt, eps, theta)
-        lam[:, 0:3], q = np.linalg.eigh(K)
+        lam[:, 0:3], q = map_rows(np.linalg.eigh, K)
         if bases is None:
             L, red = np.zeros((0, 4, 3, 3)), np.zeros(m, dtype=bool)
         else:

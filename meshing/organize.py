@@ -43,6 +43,7 @@ from meshing.forces import (
 )
 from meshing.implicit.project import project
 from meshing.mend import MendStats, mend_boundary
+from meshing.parallel import pair
 from meshing.sculpt import SculptStats, dihedral_extremes, sculpt, sculpt_adjacency
 
 log = logging.getLogger(__name__)
@@ -316,7 +317,6 @@ def organize(
     for k in range(params.max_iterations):
         if cancel is not None and cancel():
             raise MeshingError("the job was canceled", code="canceled")
-        uv, gv = f.eval(P)
         sv = size(P)
         check_now = (
             k % params.check_every == 0 or fmax < params.check_below_fmax or relax_until is not None
@@ -327,7 +327,11 @@ def organize(
             need = moved.max() > params.ttol or (signed_volumes6(P, T) <= 0.0).any()
         if need:
             t0 = time.perf_counter()
-            T_all, N_all = delaunay(P, min_volume=1e-12 * sizing.h_min**3, neighbors=True)
+            # u and grad u at the vertices (for sculpting and the criteria) on the other core
+            (uv, gv), (T_all, N_all) = pair(
+                lambda P=P: f.eval(P),
+                lambda P=P: delaunay(P, min_volume=1e-12 * sizing.h_min**3, neighbors=True),
+            )
             timings["delaunay"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             T, T_nbr = sculpt_adjacency(P, T_all, f, size, eps_hat, uv, gv, sv, sstats, N_all)
@@ -431,17 +435,21 @@ def organize(
         bmask = np.zeros(len(P), dtype=bool)
         bmask[faces.ravel()] = True
         bidx = np.flatnonzero(bmask)
-        if len(bidx):
-            ev = f.eval_active(P[bidx], params.kink_band * params.f_scale * sizing.h_min)
         rest_c = size(kernels.tet_centroids(P, T))
         rest_e = size(0.5 * (P[edges[:, 0]] + P[edges[:, 1]]))
-        F_rep = (
-            W_E * edge_force(P, edges, rest_e)
-            + W_EE * edge_edge_force(P, T, rest_c)
-            + W_VF * vertex_face_force(P, T, rest_c)
-        )
-        fc = P[faces].mean(axis=1)
-        _, g_fc = f.eval(fc)
+
+        def tet_forces(P=P, T=T, rest_c=rest_c):
+            return edge_edge_force(P, T, rest_c), vertex_face_force(P, T, rest_c)
+
+        def surface_terms(P=P, edges=edges, rest_e=rest_e, bidx=bidx, faces=faces):
+            ev = None
+            if len(bidx):
+                ev = f.eval_active(P[bidx], params.kink_band * params.f_scale * sizing.h_min)
+            return ev, edge_force(P, edges, rest_e), f.eval(P[faces].mean(axis=1))[1]
+
+        # the two per-tet force sums on a pool thread, the rest here (meshing.parallel.pair)
+        (F_ee, F_vf), (ev, F_e, g_fc) = pair(tet_forces, surface_terms)
+        F_rep = W_E * F_e + W_EE * F_ee + W_VF * F_vf
         F = F_rep.copy()
         if len(bidx):
             F[bidx] = tangential_cone(F_rep[bidx], ev.act_g, ev.act_leaf >= 0)

@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from meshing._typing import FloatArray, as_points, tol
+from meshing.parallel import map_rows
 
 K_ACTIVE = 3
 """Number of active pieces kept per point (ALGORITHM.md section 1, D6)."""
@@ -127,18 +128,20 @@ class Implicit:
     def n_leaves(self) -> int:
         return len(self._leaf_specs)
 
+    # Every evaluation treats points independently, so large arrays are evaluated in blocks
+    # on both cores (meshing.parallel.map_rows: the same bits as one call).
     def __call__(self, x: npt.ArrayLike) -> FloatArray:
         """Values ``u : (n,) float`` at ``x : (n, 3) float``."""
-        return self._value(as_points(x, "x"))
+        return map_rows(self._value, as_points(x, "x"))
 
     def eval(self, x: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
         """``(u (n,), g (n, 3))``: value and gradient of the active branch."""
-        u, g, _ = self._grad(as_points(x, "x"))
+        u, g, _ = map_rows(self._grad, as_points(x, "x"))
         return u, g
 
     def eval_leaf(self, x: npt.ArrayLike) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int32]]:
         """``(u (n,), g (n, 3), leaf (n,) int32)``: also the id of the active primitive."""
-        return self._grad(as_points(x, "x"))
+        return map_rows(self._grad, as_points(x, "x"))
 
     def eval_active(self, x: npt.ArrayLike, delta: float | None = None) -> Evaluation:
         """Full evaluation with the active sets within ``delta`` and the generalized gradient.
@@ -149,7 +152,10 @@ class Implicit:
         x = as_points(x, "x")
         if delta is None:
             delta = tol.active_rel * self.diameter()
-        u, g, leaf, au, ag, al = self._active(x, float(delta))
+        return map_rows(self._evaluation, x, float(delta))
+
+    def _evaluation(self, x: FloatArray, delta: float) -> Evaluation:
+        u, g, leaf, au, ag, al = self._active(x, delta)
         ggen = generalized_gradient(ag, al, g)
         return Evaluation(u=u, g=g, leaf=leaf, act_u=au, act_g=ag, act_leaf=al, ggen=ggen)
 

@@ -1,0 +1,160 @@
+"""meshing.parallel: blocks and pairs on a thread pool give the serial result bit for bit, for
+any thread count, in a forked child too, and nested work cannot deadlock."""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from meshing import parallel
+from meshing.compile import compile_domain
+from meshing.reconstruct import PointCloud, TriangleSoup
+from meshing.spec import parse_job
+
+BENCH = Path(__file__).resolve().parents[2] / "examples"
+
+
+@pytest.fixture(params=["1", "2", "3"])
+def n_threads(request, monkeypatch):
+    monkeypatch.setenv("MESHGEN_THREADS", request.param)
+    return int(request.param)
+
+
+@dataclass
+class Pair:
+    a: np.ndarray
+    b: np.ndarray | None
+
+
+def _rowwise(x, scale):
+    """A row-wise function with every result kind map_rows concatenates."""
+    s = np.sqrt(np.einsum("ij,ij->i", x, x)) * scale
+    return s, (np.sin(x), None), Pair(x[:, ::-1] * 2.0, None)
+
+
+def test_map_rows_concatenates_arrays_tuples_and_dataclasses_in_order(n_threads):
+    x = np.random.default_rng(0).random((1003, 3))
+    got = parallel.map_rows(_rowwise, x, 1.5, block=64)
+    want = _rowwise(x, 1.5)
+    assert np.array_equal(got[0], want[0])
+    assert np.array_equal(got[1][0], want[1][0]) and got[1][1] is None
+    assert np.array_equal(got[2].a, want[2].a) and got[2].b is None
+    # one block: the function's own result, not a copy of it
+    small = x[:10]
+    assert parallel.map_rows(lambda y: y, small, block=64) is small
+
+
+def test_map_rows_uses_the_pool_when_there_are_threads(n_threads):
+    seen = set()
+
+    def who(x):
+        seen.add(threading.current_thread().name)
+        return x.copy()
+
+    parallel.map_rows(who, np.zeros((40, 3)), block=4)
+    pooled = {s for s in seen if s.startswith("meshgen-parallel")}
+    assert (len(pooled) > 0) == (n_threads > 1)
+
+
+def test_map_rows_raises_the_functions_error(n_threads):
+    def bad(x):
+        if x[0, 0] > 0.5:
+            raise ValueError("row block failed")
+        return x
+
+    x = np.linspace(0.0, 1.0, 300).reshape(100, 3)
+    with pytest.raises(ValueError, match="row block failed"):
+        parallel.map_rows(bad, x, block=10)
+
+
+def test_map_rows_refuses_what_it_cannot_concatenate(n_threads):
+    with pytest.raises(TypeError, match="cannot concatenate"):
+        parallel.map_rows(lambda x: "text", np.zeros((20, 3)), block=5)
+
+
+def test_pair_returns_both_results_and_raises_either_error(n_threads):
+    a, b = parallel.pair(lambda: 1 + 1, lambda: "b")
+    assert (a, b) == (2, "b")
+
+    def fail():
+        raise RuntimeError("first failed")
+
+    with pytest.raises(RuntimeError, match="first failed"):
+        parallel.pair(fail, lambda: 0)
+    with pytest.raises(RuntimeError, match="first failed"):
+        parallel.pair(lambda: 0, fail)
+
+
+def test_nested_work_on_a_pool_thread_runs_serially_instead_of_deadlocking(monkeypatch):
+    monkeypatch.setenv("MESHGEN_THREADS", "2")  # one pool thread: a nested wait would hang
+    x = np.random.default_rng(1).random((500, 3))
+
+    def inner():
+        return parallel.map_rows(lambda y: y * 2.0, x, block=16)
+
+    done = []
+    t = threading.Thread(target=lambda: done.append(parallel.pair(inner, inner)), daemon=True)
+    t.start()
+    t.join(timeout=60)
+    assert done, "pair(map_rows, map_rows) did not finish"
+    assert np.array_equal(done[0][0], 2.0 * x) and np.array_equal(done[0][1], 2.0 * x)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_a_forked_child_builds_its_own_pool(monkeypatch):
+    monkeypatch.setenv("MESHGEN_THREADS", "2")
+    x = np.random.default_rng(2).random((300, 3))
+    parallel.map_rows(np.sqrt, x, block=8)  # the parent's pool exists and has a thread
+    pid = os.fork()
+    if pid == 0:  # the child: the same blocks again, on a pool of its own
+        try:
+            ok = np.array_equal(parallel.map_rows(np.sqrt, x, block=8), np.sqrt(x))
+            os._exit(0 if ok else 3)
+        except BaseException:
+            os._exit(4)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
+def test_a_bad_thread_count_names_the_variable(monkeypatch, value):
+    monkeypatch.setenv("MESHGEN_THREADS", value)
+    with pytest.raises(ValueError, match="MESHGEN_THREADS must be a positive integer"):
+        parallel.threads()
+
+
+def _domains():
+    for path in sorted(BENCH.glob("*.json")):
+        yield path.stem, compile_domain(parse_job(json.loads(path.read_text())).domain)
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(800, 3))
+    p /= np.linalg.norm(p, axis=1)[:, None]
+    faces = ConvexHull(p).simplices.copy()
+    yield "soup", TriangleSoup(p, faces, epsilon=0.05)
+    yield "points", PointCloud(p, p, epsilon=0.05)
+
+
+@pytest.mark.parametrize("name,f", list(_domains()), ids=lambda v: v if isinstance(v, str) else "")
+def test_implicit_evaluations_in_blocks_equal_one_call_bit_for_bit(monkeypatch, name, f):
+    monkeypatch.setattr(parallel, "BLOCK", 512)  # four blocks, the last one short
+    lo, hi = f.bounds()
+    x = lo + np.random.default_rng(4).random((3 * parallel.BLOCK + 17, 3)) * (hi - lo)
+    whole_u = f._value(x)
+    whole_g = f._grad(x)
+    whole_ev = f._evaluation(x, 1e-3)
+    for n in ("1", "2"):
+        monkeypatch.setenv("MESHGEN_THREADS", n)
+        assert np.array_equal(f(x), whole_u)
+        u, g, leaf = f.eval_leaf(x)
+        assert np.array_equal(u, whole_g[0]) and np.array_equal(g, whole_g[1])
+        assert np.array_equal(leaf, whole_g[2])
+        ev = f.eval_active(x, 1e-3)
+        for k in ("u", "g", "leaf", "act_u", "act_g", "act_leaf", "ggen"):
+            assert np.array_equal(getattr(ev, k), getattr(whole_ev, k), equal_nan=True), k
