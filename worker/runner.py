@@ -367,6 +367,15 @@ def _spawn(env: dict[str, str]) -> subprocess.Popen:
     return subprocess.Popen(worker_command(), env=env, preexec_fn=_kill_with_parent)
 
 
+def worker_threads(n: int) -> int:
+    """Threads per worker process when ``n`` share this machine's usable CPUs (at least 1)."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, cpus // max(n, 1))
+
+
 def run_workers(
     settings: Settings,
     n: int,
@@ -379,6 +388,9 @@ def run_workers(
     them (SIGTERM: a warm shutdown that lets the current job finish for up to 5 s, then
     SIGKILL; a job cut short is re-run by the reaper later)."""
     env = {**os.environ, **settings.environ(), "OPENBLAS_NUM_THREADS": "1"}
+    # the cores shared out among the workers (meshing.parallel): one worker meshes on all of
+    # them, n workers on n cores get one each instead of n threads fighting for every core
+    env.setdefault("MESHGEN_THREADS", str(worker_threads(n)))
     procs: list[subprocess.Popen] = []
     backoff = [0.0] * n
     for _ in range(n):

@@ -175,3 +175,40 @@ def test_memory_cap_fails_cleanly_without_retry(queue, settings):
         assert workers[0].poll() is None
     finally:
         stop(workers)
+
+
+@pytest.mark.parametrize("preset", [None, "3"])
+def test_supervised_workers_share_the_cpus_unless_meshgen_threads_is_set(
+    queue, settings, monkeypatch, preset
+):
+    """run_workers gives each of its n workers cpus // n mesher threads (MESHGEN_THREADS, read
+    by meshing.parallel), and leaves a value the operator set alone."""
+    import threading
+
+    from worker.runner import run_workers, worker_threads
+
+    cpus = len(os.sched_getaffinity(0))
+    assert worker_threads(1) == cpus and worker_threads(10 * cpus) == 1
+    if preset is None:
+        monkeypatch.delenv("MESHGEN_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("MESHGEN_THREADS", preset)
+    stop_event = threading.Event()
+    holder: list = []
+    sup = threading.Thread(
+        target=run_workers,
+        args=(settings, 2),
+        kwargs={"stop": stop_event, "on_start": holder.append, "reaper": False},
+        daemon=True,
+    )
+    sup.start()
+    try:
+        wait_for(lambda: holder, 30)
+        want = preset or str(max(1, cpus // 2))
+        for p in holder[0]:
+            with open(f"/proc/{p.pid}/environ", "rb") as fh:
+                env = dict(item.split(b"=", 1) for item in fh.read().split(b"\0") if b"=" in item)
+            assert env[b"MESHGEN_THREADS"].decode() == want
+    finally:
+        stop_event.set()
+        sup.join(30)
