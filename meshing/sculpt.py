@@ -22,6 +22,7 @@ import numpy as np
 from meshing import kernels
 from meshing._typing import FloatArray, IntArray
 from meshing.delaunay import oriented_boundary_faces, tet_neighbors
+from meshing.parallel import map_rows
 
 BRIDGE_SAMPLES = np.array([0.25, 0.5, 0.75])
 """Samples on the segment from a face vertex to the incentre (the incentre itself, t = 1,
@@ -192,7 +193,7 @@ def sculpt_adjacency(
     if neighbors is None:
         neighbors = tet_neighbors(tets)
     points = _f64(points)
-    c = kernels.tet_centroids(points, _i64(tets))
+    c = map_rows(lambda t: kernels.tet_centroids(points, t), _i64(tets))
     uc, gc = f.eval(c)
     inside = uc <= 0.0
     stats.outside = int((~inside).sum())
@@ -206,7 +207,8 @@ def sculpt_adjacency(
     gcn = _norm(gc)
     dist_c = uc / np.maximum(gcn, 1e-300)
 
-    elen, mids = kernels.tet_edges(points, T)  # (m, 6), (6 m, 3)
+    # per-tet kernels in row blocks on both cores (meshing.parallel: the same bits)
+    elen, mids = map_rows(lambda t: kernels.tet_edges(points, t), T)  # (m, 6), (6 m, 3)
     hmid = _f64(size(mids)).reshape(m, 6)
 
     gvn = np.maximum(_norm(gv), 1e-300)
@@ -230,7 +232,7 @@ def sculpt_adjacency(
     ghat = gv / gvn[:, None]
     enters = np.ones((m, 4), dtype=bool)
     idx = np.flatnonzero(cand)
-    enters[idx] = enters_tet(points, T[idx], ghat)
+    enters[idx] = map_rows(lambda t: enters_tet(points, t, ghat), T[idx])
     # (m, 4): removing the tet would expose this vertex wrongly: deep with an outward
     # direction that misses the tet (D13), or deeper than EXPOSE_LIMIT M f whatever its
     # direction (a dent no later projection repairs without distortion)
@@ -238,7 +240,7 @@ def sculpt_adjacency(
 
     dmin, dmax = np.full(m, 90.0), np.full(m, 90.0)
     idx = np.flatnonzero(near)
-    dmin[idx], dmax[idx] = dihedral_extremes(points, T[idx])
+    dmin[idx], dmax[idx] = map_rows(lambda t: dihedral_extremes(points, t), T[idx])
     flat = (dmin < FLAT_MIN_DIHEDRAL) | (dmax > FLAT_MAX_DIHEDRAL)
 
     alive = np.ones(m, dtype=bool)

@@ -158,3 +158,35 @@ def test_implicit_evaluations_in_blocks_equal_one_call_bit_for_bit(monkeypatch, 
         ev = f.eval_active(x, 1e-3)
         for k in ("u", "g", "leaf", "act_u", "act_g", "act_leaf", "ggen"):
             assert np.array_equal(getattr(ev, k), getattr(whole_ev, k), equal_nan=True), k
+
+
+def test_sculpting_in_blocks_keeps_the_same_tets_in_the_same_order(monkeypatch):
+    """sculpt_adjacency's per-tet kernels and evaluations run in row blocks: kept tets and
+    their adjacency equal the serial, unblocked run's."""
+    from meshing.delaunay import delaunay
+    from meshing.sculpt import SculptStats, sculpt_adjacency
+
+    job = parse_job(json.loads((BENCH / "D3.json").read_text()))
+    f = compile_domain(job.domain)
+    lo, hi = f.bounds()
+    rng = np.random.default_rng(5)
+    p = lo - 0.1 + rng.random((6000, 3)) * (hi - lo + 0.2)
+    p = p[f(p) < 0.02]
+    t_all, n_all = delaunay(p, min_volume=1e-12, neighbors=True)
+    h = float(job.sizing.h)
+
+    def run():
+        uv, gv = f.eval(p)
+        sv = np.full(len(p), h)
+        return sculpt_adjacency(
+            p, t_all, f, lambda x: np.full(len(x), h), 0.1, uv, gv, sv, SculptStats(), n_all
+        )
+
+    monkeypatch.setenv("MESHGEN_THREADS", "1")
+    monkeypatch.setattr(parallel, "BLOCK", 10**9)
+    kept, nbr = run()
+    monkeypatch.setenv("MESHGEN_THREADS", "2")
+    monkeypatch.setattr(parallel, "BLOCK", 512)
+    kept2, nbr2 = run()
+    assert len(t_all) > 8 * 512 and 0 < len(kept) < len(t_all)
+    assert np.array_equal(kept, kept2) and np.array_equal(nbr, nbr2)
