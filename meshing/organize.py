@@ -43,7 +43,7 @@ from meshing.forces import (
 )
 from meshing.implicit.project import project
 from meshing.mend import MendStats, mend_boundary
-from meshing.parallel import pair
+from meshing.parallel import map_rows, pair
 from meshing.sculpt import SculptStats, dihedral_extremes, sculpt, sculpt_adjacency
 
 log = logging.getLogger(__name__)
@@ -234,8 +234,9 @@ def _solid_euler(
 def _radius_edge(points: FloatArray, tets: IntArray) -> FloatArray:
     """Circumradius over shortest edge of every tet (numba; :func:`_radius_edge_numpy` is the
     reference)."""
-    return kernels.radius_edge(
-        np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tets, dtype=np.int64)
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    return map_rows(
+        lambda t: kernels.radius_edge(points, t), np.ascontiguousarray(tets, dtype=np.int64)
     )
 
 
@@ -813,10 +814,10 @@ def _criteria(
         np.sqrt(np.einsum("ij,ij->i", nf, nf) * np.einsum("ij,ij->i", gc, gc)), 1e-300
     )
     normal_fail = int((cosang < 1.0 - params.c_b * eps_hat).sum())
-    dmin, dmax = dihedral_extremes(P, T)
+    dmin, dmax = map_rows(lambda t: dihedral_extremes(P, t), T)
     sliver = dmin < params.sliver_angle
     needles = int((sliver & (_radius_edge(P, T) > params.needle_radius_edge)).sum())
-    inverted = int((signed_volumes6(P, T) <= 0.0).sum())
+    inverted = int((map_rows(lambda t: signed_volumes6(P, t), T) <= 0.0).sum())
     n_sliver = int(sliver.sum())
     return Criteria(
         iteration=k,
