@@ -46,7 +46,7 @@ from meshing import kernels as _kernels
 from meshing._typing import FloatArray
 from meshing.flips import FlipStats, peel_slivers, remove_edges
 from meshing.mend import CollapseStats, Stars, collapse_pinned_edges
-from meshing.parallel import map_rows
+from meshing.parallel import map_blocks, map_rows
 
 THETA = 0.8
 """Weight of the volume term mu in phi (C9)."""
@@ -354,7 +354,10 @@ def element_energy(
     returns : (m,) float (``+inf`` for a tet with ``chi <= 0``)
     """
     X, s = _f64(X), _f64(s)
-    return _kernels.tet_energies(X, s, _BREF, UNIT_VOLUME, float(eps), float(theta), float(power))
+    eps, theta, power = float(eps), float(theta), float(power)
+    return map_blocks(
+        lambda X, s: _kernels.tet_energies(X, s, _BREF, UNIT_VOLUME, eps, theta, power), (X, s)
+    )
 
 
 def element_energy_numpy(
@@ -402,7 +405,10 @@ def element_derivatives(
         return element_derivatives_numpy(X, s, eps, theta, hessian, bases, power)
     X, s = _f64(X), _f64(s)
     eps, theta, power = float(eps), float(theta), float(power)
-    E, G, phi = _kernels.tet_gradients(X, s, _BREF, UNIT_VOLUME, eps, theta, 1.0)
+    # per-tet kernels and batched LAPACK in row blocks on both cores (the same bits)
+    E, G, phi = map_blocks(
+        lambda X, s: _kernels.tet_gradients(X, s, _BREF, UNIT_VOLUME, eps, theta, 1.0), (X, s)
+    )
     w = UNIT_VOLUME * s**3
     scale = None
     if power != 1.0:
@@ -413,9 +419,11 @@ def element_derivatives(
     if hessian == "psd":
         # LAPACK's SVD and 3 x 3 eigh as in the reference, everything around them in numba
         m = X.shape[0]
-        # batched LAPACK, one matrix at a time: blocks on both cores give the same bits
-        U, sig, Vt = map_rows(np.linalg.svd, _kernels.tet_jacobians(X, s, _BREF))
-        U, V, sig, K, lam = _kernels.tet_scaling_systems(U, sig, Vt, eps, theta)
+        J = map_blocks(lambda X, s: _kernels.tet_jacobians(X, s, _BREF), (X, s))
+        U, sig, Vt = map_rows(np.linalg.svd, J)
+        U, V, sig, K, lam = map_blocks(
+            lambda U, sig, Vt: _kernels.tet_scaling_systems(U, sig, Vt, eps, theta), (U, sig, Vt)
+        )
         lam[:, 0:3], q = map_rows(np.linalg.eigh, K)
         if bases is None:
             L, red = np.zeros((0, 4, 3, 3)), np.zeros(m, dtype=bool)
@@ -423,7 +431,21 @@ def element_derivatives(
             L = _f64(bases)
             red = ~(L == np.eye(3)).all(axis=(1, 2, 3))
         correct = scale is not None and bool(np.all(np.isfinite(phi)))
-        H = _kernels.tet_psd_hessians(U, V, q, lam, s, w, _BREF, L, red, G, phi, power, correct)
+        per_tet = (U, V, q, lam, s, w, red, G, phi)
+        if L.shape[0]:
+            H = map_blocks(
+                lambda U, V, q, lam, s, w, red, G, phi, L: _kernels.tet_psd_hessians(
+                    U, V, q, lam, s, w, _BREF, L, red, G, phi, power, correct
+                ),
+                (*per_tet, L),
+            )
+        else:
+            H = map_blocks(
+                lambda U, V, q, lam, s, w, red, G, phi: _kernels.tet_psd_hessians(
+                    U, V, q, lam, s, w, _BREF, L, red, G, phi, power, correct
+                ),
+                per_tet,
+            )
     if scale is not None:
         G = scale[:, None, None] * G
     return E, G, H

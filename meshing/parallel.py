@@ -108,19 +108,33 @@ def map_rows(fn: Callable[..., Any], x: np.ndarray, *args: Any, block: int | Non
 
     block : rows per block (default :data:`BLOCK`)
     """
+    return map_blocks(fn, (x,), *args, block=block)
+
+
+def map_blocks(
+    fn: Callable[..., Any], arrays: Sequence[np.ndarray], *args: Any, block: int | None = None
+) -> Any:
+    """:func:`map_rows` over several arrays of one length: ``fn(*blocks, *args)`` with the same
+    rows of every array in ``arrays``."""
     block = BLOCK if block is None else block
-    m = x.shape[0]
+    m = arrays[0].shape[0]
+    if any(a.shape[0] != m for a in arrays):
+        raise ValueError(f"map_blocks needs arrays of one length, got {[len(a) for a in arrays]}")
     if m <= block:
-        return fn(x, *args)
+        return fn(*arrays, *args)
     starts = range(0, m, block)
+
+    def part(a: int) -> Any:
+        return fn(*(arr[a : a + block] for arr in arrays), *args)
+
     n = threads()
     if n < 2 or _serial():
-        parts = [fn(x[a : a + block], *args) for a in starts]
+        parts = [part(a) for a in starts]
     else:
         pool = _executor(n)
-        futs: list[Future] = [pool.submit(fn, x[a : a + block], *args) for a in starts[1:]]
+        futs: list[Future] = [pool.submit(part, a) for a in starts[1:]]
         try:
-            head = fn(x[:block], *args)
+            head = part(0)
         finally:
             rest = [f.result() for f in futs]
         parts = [head, *rest]

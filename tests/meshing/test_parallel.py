@@ -190,3 +190,34 @@ def test_sculpting_in_blocks_keeps_the_same_tets_in_the_same_order(monkeypatch):
     kept2, nbr2 = run()
     assert len(t_all) > 8 * 512 and 0 < len(kept) < len(t_all)
     assert np.array_equal(kept, kept2) and np.array_equal(nbr, nbr2)
+
+
+@pytest.mark.parametrize("power", [1.0, 8.0])
+@pytest.mark.parametrize("reduced", [False, True])
+def test_element_derivatives_in_blocks_equal_one_call(monkeypatch, power, reduced):
+    """The optimizer's per-tet kernels and batched SVD / eigh in row blocks on two threads:
+    energies, gradients and PSD Hessians equal the unblocked serial call's."""
+    from meshing import optimize as opt
+    from tests.meshing.test_optimize_kernels import _bases, _tets
+
+    X, s = _tets(6, 300)
+    L = _bases(7, X.shape[0]) if reduced else None
+    monkeypatch.setenv("MESHGEN_THREADS", "1")
+    monkeypatch.setattr(parallel, "BLOCK", 10**9)
+    whole = opt.element_derivatives(X, s, 0.1, hessian="psd", bases=L, power=power)
+    e_whole = opt.element_energy(X, s, 0.1, power=power)
+    monkeypatch.setenv("MESHGEN_THREADS", "2")
+    monkeypatch.setattr(parallel, "BLOCK", 97)  # blocks that split the kinds of tets
+    blocked = opt.element_derivatives(X, s, 0.1, hessian="psd", bases=L, power=power)
+    assert X.shape[0] > 10 * 97
+    for a, b in zip(whole, blocked, strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+    assert np.array_equal(opt.element_energy(X, s, 0.1, power=power), e_whole, equal_nan=True)
+
+
+def test_map_blocks_splits_every_array_alike_and_refuses_unequal_lengths(n_threads):
+    x, y = np.arange(300.0).reshape(100, 3), np.arange(100.0)
+    got = parallel.map_blocks(lambda a, b, c: a[:, 0] * b + c, (x, y), 0.5, block=9)
+    assert np.array_equal(got, x[:, 0] * y + 0.5)
+    with pytest.raises(ValueError, match="arrays of one length"):
+        parallel.map_blocks(lambda a, b: a, (x, y[:-1]), block=9)
