@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from meshing._typing import FloatArray, IntArray, as_cells, as_points
+from meshing.parallel import map_rows
 
 __all__ = [
     "EDGES",
@@ -127,6 +128,12 @@ def dihedral_angles(points: npt.ArrayLike, tets: npt.ArrayLike) -> FloatArray:
     returns : (m, 6) float, column ``j`` is the edge ``EDGES[j]``
     """
     points, tets = as_points(points), as_cells(tets, 4, "tets")
+    # row-wise: blocks of tets on both cores give the same bits (meshing.parallel)
+    return map_rows(lambda t: _dihedral_angles(points, t), tets)
+
+
+def _dihedral_angles(points: FloatArray, tets: IntArray) -> FloatArray:
+    """:func:`dihedral_angles` of validated input: points (n, 3) float, tets (m, 4) int."""
     # coordinate planes (3, m, 4): component-wise arithmetic is several times faster than
     # np.cross / einsum over (m, 6, 3) stacks
     p = np.moveaxis(points[tets], 2, 0)

@@ -221,3 +221,15 @@ def test_map_blocks_splits_every_array_alike_and_refuses_unequal_lengths(n_threa
     assert np.array_equal(got, x[:, 0] * y + 0.5)
     with pytest.raises(ValueError, match="arrays of one length"):
         parallel.map_blocks(lambda a, b: a, (x, y[:-1]), block=9)
+
+
+def test_dihedral_angles_in_blocks_equal_one_call(monkeypatch):
+    from meshing.quality import _dihedral_angles, dihedral_angles
+    from tests.meshing.test_optimize_kernels import _tets
+
+    X, _ = _tets(8, 200)
+    pts, tets = X.reshape(-1, 3), np.arange(4 * X.shape[0]).reshape(-1, 4)
+    monkeypatch.setenv("MESHGEN_THREADS", "2")
+    monkeypatch.setattr(parallel, "BLOCK", 101)
+    assert len(tets) > 10 * 101
+    assert np.array_equal(dihedral_angles(pts, tets), _dihedral_angles(pts, tets), equal_nan=True)
