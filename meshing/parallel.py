@@ -129,15 +129,28 @@ def map_blocks(
 
     n = threads()
     if n < 2 or _serial():
-        parts = [part(a) for a in starts]
-    else:
-        pool = _executor(n)
-        futs: list[Future] = [pool.submit(part, a) for a in starts[1:]]
-        try:
-            head = part(0)
-        finally:
-            rest = [f.result() for f in futs]
-        parts = [head, *rest]
+        return _concat([part(a) for a in starts])
+    # the caller and n - 1 pool threads take the next block until none is left; each result
+    # goes to its block's slot, so the order is the blocks' whatever thread computed them
+    parts: list[Any] = [None] * len(starts)
+    taken = iter(range(len(starts)))
+    lock = threading.Lock()
+
+    def work() -> None:
+        while True:
+            with lock:
+                i = next(taken, None)
+            if i is None:
+                return
+            parts[i] = part(starts[i])
+
+    pool = _executor(n)
+    futs: list[Future] = [pool.submit(work) for _ in range(min(n, len(starts)) - 1)]
+    try:
+        work()
+    finally:
+        for fut in futs:
+            fut.result()
     return _concat(parts)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,16 +52,19 @@ def test_map_rows_concatenates_arrays_tuples_and_dataclasses_in_order(n_threads)
     assert parallel.map_rows(lambda y: y, small, block=64) is small
 
 
-def test_map_rows_uses_the_pool_when_there_are_threads(n_threads):
+def test_map_rows_shares_the_blocks_among_the_threads(n_threads):
     seen = set()
 
     def who(x):
         seen.add(threading.current_thread().name)
+        time.sleep(0.01)  # long enough that every thread gets blocks
         return x.copy()
 
     parallel.map_rows(who, np.zeros((40, 3)), block=4)
     pooled = {s for s in seen if s.startswith("meshgen-parallel")}
-    assert (len(pooled) > 0) == (n_threads > 1)
+    # the caller takes blocks too (it is not left waiting while the pool does the rest)
+    assert threading.current_thread().name in seen
+    assert len(pooled) == min(n_threads, 10) - 1
 
 
 def test_map_rows_raises_the_functions_error(n_threads):
