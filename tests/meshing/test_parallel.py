@@ -16,7 +16,7 @@ from scipy.spatial import ConvexHull
 
 from meshing import parallel
 from meshing.compile import compile_domain
-from meshing.reconstruct import PointCloud, TriangleSoup
+from meshing.reconstruct import ContourStack, PointCloud, TriangleSoup
 from meshing.spec import parse_job
 
 BENCH = Path(__file__).resolve().parents[2] / "examples"
@@ -143,6 +143,11 @@ def _domains():
     faces = ConvexHull(p).simplices.copy()
     yield "soup", TriangleSoup(p, faces, epsilon=0.05)
     yield "points", PointCloud(p, p, epsilon=0.05)
+    t = np.linspace(0.0, 2.0 * np.pi, 60, endpoint=False)
+    circle = np.stack([np.cos(t), np.sin(t)], axis=1)
+    sections = [{"z": z, "loops": [(r * circle).tolist()]} for z, r in ((0.0, 1.0), (1.0, 0.5))]
+    yield "contours", ContourStack(sections, epsilon=0.02)
+    yield "contours-centroids", ContourStack(sections, epsilon=0.02, field="centroids")
 
 
 @pytest.mark.parametrize("name,f", list(_domains()), ids=lambda v: v if isinstance(v, str) else "")
