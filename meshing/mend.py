@@ -97,6 +97,95 @@ def _boundary_euler(tets: IntArray, n_points: int) -> tuple[int, bool]:
     return int(chk["euler"]), bool(chk["closed"] and chk["manifold"])
 
 
+def _vertex_tets(tets: IntArray, n_points: int) -> tuple[IntArray, IntArray]:
+    """CSR of the tets around each vertex: ``idx[ptr[v]:ptr[v + 1]]``."""
+    flat = tets.ravel()
+    order = np.argsort(flat, kind="stable")
+    ptr = np.zeros(n_points + 1, dtype=np.int64)
+    np.cumsum(np.bincount(flat, minlength=n_points), out=ptr[1:])
+    return ptr, order // 4
+
+
+def _surface_change(
+    tets: IntArray,
+    nb: IntArray,
+    star: tuple[IntArray, IntArray],
+    before: np.ndarray,
+    after: np.ndarray,
+    group: IntArray,
+) -> tuple[int, bool]:
+    """What toggling the tets ``group`` does to the boundary surface of the tets ``before``
+    (a closed 2-manifold), found from the tets around the group's vertices alone.
+
+    Only faces of the group's tets change, so only vertices and edges of those faces can
+    change; every face through one of the group's vertices belongs to a tet of ``star``. The
+    result equals :func:`_boundary_euler` of ``after`` against ``before``, whole-mesh checks
+    being ``O(m log m)`` per toggle (tested against them).
+
+    tets : (m, 4); nb : (m, 4) adjacency (-1: none); before, after : (m,) bool
+    returns : (change of the Euler characteristic, whether the surface around the group is
+    still closed and manifold: every edge between group vertices in zero or two faces of
+    opposite directions, the faces at every group vertex one fan)
+    """
+    ptr, idx = star
+    vg = np.unique(tets[group])
+    local = np.unique(np.concatenate([idx[ptr[v] : ptr[v + 1]] for v in vg.tolist()]))
+    counts = []
+    ok = True
+    for state, check in ((before, False), (after, True)):
+        t = local[state[local]]
+        other = nb[t]
+        bnd = (other < 0) | ~state[np.maximum(other, 0)]
+        faces = tets[t[:, None, None], FACE_TABLE[None]][bnd]  # (k, 3), outward
+        faces = faces[np.isin(faces, vg).any(axis=1)]
+        tail = faces.ravel()
+        head = faces[:, [1, 2, 0]].ravel()
+        both = np.isin(tail, vg) & np.isin(head, vg)
+        n = len(ptr) - 1
+        keys = np.minimum(tail, head)[both] * n + np.maximum(tail, head)[both]
+        ukeys, inverse, ecount = np.unique(keys, return_inverse=True, return_counts=True)
+        n_verts = len(np.intersect1d(vg, faces.ravel()))
+        counts.append(n_verts - len(ukeys) + len(faces))
+        if not check:
+            continue
+        if np.any(ecount != 2):
+            ok = False  # an open edge, or more than two faces on one
+            break
+        # the two half-edges of an edge must run in opposite directions
+        dirs = (tail[both] < head[both]).astype(np.int64)
+        if np.any(np.bincount(inverse, weights=dirs, minlength=len(ukeys)) != 1):
+            ok = False
+            break
+        # one fan at every group vertex: its faces joined across the edges through it that
+        # exactly two faces share
+        ok = all(_one_fan(faces, v) for v in vg.tolist())
+    return counts[1] - counts[0], ok
+
+
+def _one_fan(faces: IntArray, v: int) -> bool:
+    """Do the faces through ``v`` form a single fan (none: true)?"""
+    at = faces[(faces == v).any(axis=1)]
+    if len(at) == 0:
+        return True
+    others = [[w for w in row if w != v] for row in at.tolist()]
+    by_end: dict[int, list[int]] = {}
+    for i, ends in enumerate(others):
+        for w in ends:
+            by_end.setdefault(w, []).append(i)
+    parent = list(range(len(at)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for fs in by_end.values():
+        if len(fs) == 2:
+            parent[root(fs[0])] = root(fs[1])
+    return len({root(i) for i in range(len(at))}) == 1
+
+
 def mend_boundary(
     points: FloatArray,
     tets_all: IntArray,
@@ -196,14 +285,18 @@ def mend_boundary(
         e = dist[exposed].max() if exposed.any() else 0.0
         return float(c - e)
 
+    star = _vertex_tets(tets_all, n)
+
     def try_toggle(group: IntArray, adding: bool) -> bool:
         nonlocal inmesh
         if gain_of(group, adding) <= 0.0:
             return False
         trial = inmesh.copy()
         trial[group] = adding
-        euler, ok = _boundary_euler(tets_all[trial], n)
-        if not ok or euler != euler0:
+        # the surface is a closed manifold of Euler characteristic euler0 before each toggle:
+        # only the part around the group can change (_surface_change)
+        d_euler, ok = _surface_change(tets_all, nb, star, inmesh, trial, group)
+        if not ok or d_euler != 0:
             return False
         inmesh = trial
         return True

@@ -176,3 +176,45 @@ def test_collapse_of_twins_on_one_edge_goes_the_other_way_when_the_first_inverts
             # a twin went: the two are no longer both there
             assert not (n - 2 in old and n - 1 in old)
     assert reversed_runs >= 2
+
+
+def test_the_local_surface_check_agrees_with_the_whole_mesh_one():
+    """mend's toggles are judged from the tets around them (_surface_change): on a random walk
+    of 400 toggles of one to four tets near the boundary, its verdict and Euler change equal
+    those of the whole-mesh check (_boundary_euler), accepted and refused toggles alike."""
+    from meshing.delaunay import tet_neighbors
+    from meshing.mend import _boundary_euler, _surface_change, _vertex_tets
+
+    p, t_all, kept, _ = cube_mesh()
+    n = len(p)
+    nb = tet_neighbors(t_all)
+    star = _vertex_tets(t_all, n)
+    rows = {r: i for i, r in enumerate(map(tuple, np.sort(t_all, axis=1).tolist()))}
+    inmesh = np.zeros(len(t_all), dtype=bool)
+    inmesh[[rows[r] for r in map(tuple, np.sort(kept, axis=1).tolist())]] = True
+    euler0, ok0 = _boundary_euler(t_all[inmesh], n)
+    assert ok0
+    rng = np.random.default_rng(11)
+    verdicts = {True: 0, False: 0}
+    for _ in range(400):
+        # a tet on the boundary (either side) and up to three of its neighbours
+        bt = np.flatnonzero(inmesh & (np.where(nb >= 0, ~inmesh[np.maximum(nb, 0)], True)).any(1))
+        seed = int(rng.choice(bt))
+        if rng.random() < 0.5:
+            across = nb[seed][nb[seed] >= 0]
+            across = across[~inmesh[across]]
+            seed = int(rng.choice(across)) if len(across) else seed
+        ring = nb[seed][nb[seed] >= 0]
+        group = np.unique(np.concatenate([[seed], rng.permutation(ring)[: rng.integers(0, 4)]]))
+        adding = not inmesh[seed]
+        trial = inmesh.copy()
+        trial[group] = adding
+        d_local, ok_local = _surface_change(t_all, nb, star, inmesh, trial, group)
+        euler, ok = _boundary_euler(t_all[trial], n)
+        assert ok_local == ok
+        if ok:
+            assert d_local == euler - euler0
+        verdicts[ok and euler == euler0] += 1
+        if ok and euler == euler0:
+            inmesh = trial  # walk on, so later toggles meet other shapes
+    assert verdicts[True] > 50 and verdicts[False] > 50, verdicts
