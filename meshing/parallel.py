@@ -6,9 +6,11 @@ ufunc chains, which release the GIL on arrays of any size, so plain threads run 
 side. Everything here is bit-for-bit the same as the serial computation, whatever the number
 of threads:
 
-- :func:`map_rows` cuts an array into blocks of a fixed :data:`BLOCK` rows (not into one
-  block per thread), so a row is computed in the same block, by the same code path, on a
-  machine with one core or with sixteen; the blocks' results are concatenated in order.
+- :func:`map_rows` (one array) and :func:`map_blocks` (several of one length) cut the rows
+  into blocks of a fixed :data:`BLOCK` (not into one block per thread), so a row is computed
+  in the same block, by the same code path, on a machine with one core or with sixteen; the
+  caller and the pool threads take blocks until none is left, and the results are
+  concatenated in block order.
 - :func:`pair` runs two functions that share no output; each result is what the function
   returns alone.
 
@@ -86,8 +88,8 @@ def _executor(n: int) -> ThreadPoolExecutor:
 def pair(first: Callable[[], T], second: Callable[[], U]) -> tuple[T, U]:
     """``(first(), second())``, with ``first`` on a pool thread when there are two or more.
 
-    The two must not write to shared arrays. An exception of either is raised here (that of
-    ``second`` first, after ``first`` has finished).
+    The two must not write to shared arrays. An exception of either is raised here, after
+    both have finished (``first``'s when both fail).
     """
     n = threads()
     if n < 2 or _serial():
