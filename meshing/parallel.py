@@ -94,7 +94,10 @@ def pair(first: Callable[[], T], second: Callable[[], U]) -> tuple[T, U]:
     n = threads()
     if n < 2 or _serial():
         return first(), second()
-    fut = _executor(n).submit(first)
+    try:
+        fut = _executor(n).submit(first)
+    except RuntimeError:  # no thread could be started (an address-space cap, say): serially
+        return first(), second()
     try:
         b = second()
     finally:
@@ -147,7 +150,12 @@ def map_blocks(
             parts[i] = part(starts[i])
 
     pool = _executor(n)
-    futs: list[Future] = [pool.submit(work) for _ in range(min(n, len(starts)) - 1)]
+    futs: list[Future] = []
+    try:
+        for _ in range(min(n, len(starts)) - 1):
+            futs.append(pool.submit(work))
+    except RuntimeError:
+        pass  # no (more) threads could be started: the caller takes the blocks left
     try:
         work()
     finally:

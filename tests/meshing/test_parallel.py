@@ -242,3 +242,35 @@ def test_dihedral_angles_in_blocks_equal_one_call(monkeypatch):
     monkeypatch.setattr(parallel, "BLOCK", 101)
     assert len(tets) > 10 * 101
     assert np.array_equal(dihedral_angles(pts, tets), _dihedral_angles(pts, tets), equal_nan=True)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork and /proc")
+def test_under_an_address_space_cap_too_tight_for_a_thread_the_caller_does_the_work():
+    """A work horse runs under RLIMIT_AS; when no thread stack fits, pair and map_rows compute
+    everything in the calling thread instead of failing the job."""
+    import resource
+
+    x = np.random.default_rng(9).random((100, 3))
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.environ["MESHGEN_THREADS"] = "2"
+            parallel._pool = None  # no pool yet in this process: the next call starts threads
+            with open("/proc/self/status") as fh:
+                vm = next(int(line.split()[1]) for line in fh if line.startswith("VmSize:"))
+            # threads with 256 MiB stacks under a cap 64 MiB above the present size
+            threading.stack_size(256 << 20)
+            cap = (vm << 10) + (64 << 20)
+            resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+            try:
+                threading.Thread(target=lambda: None).start()
+                os._exit(5)  # a thread fits after all: the test cannot tell
+            except RuntimeError:
+                pass
+            ok = np.array_equal(parallel.map_rows(np.sqrt, x, block=7), np.sqrt(x))
+            ok &= parallel.pair(lambda: 1, lambda: 2) == (1, 2)
+            os._exit(0 if ok else 3)
+        except BaseException:
+            os._exit(4)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
