@@ -431,21 +431,14 @@ def element_derivatives(
             L = _f64(bases)
             red = ~(L == np.eye(3)).all(axis=(1, 2, 3))
         correct = scale is not None and bool(np.all(np.isfinite(phi)))
-        per_tet = (U, V, q, lam, s, w, red, G, phi)
-        if L.shape[0]:
-            H = map_blocks(
-                lambda U, V, q, lam, s, w, red, G, phi, L: _kernels.tet_psd_hessians(
-                    U, V, q, lam, s, w, _BREF, L, red, G, phi, power, correct
-                ),
-                (*per_tet, L),
+
+        def psd(U, V, q, lam, s, w, red, G, phi, L=L):
+            return _kernels.tet_psd_hessians(
+                U, V, q, lam, s, w, _BREF, L, red, G, phi, power, correct
             )
-        else:
-            H = map_blocks(
-                lambda U, V, q, lam, s, w, red, G, phi: _kernels.tet_psd_hessians(
-                    U, V, q, lam, s, w, _BREF, L, red, G, phi, power, correct
-                ),
-                per_tet,
-            )
+
+        # bases split with the tets when there are any (none: the kernel's g = G)
+        H = map_blocks(psd, (U, V, q, lam, s, w, red, G, phi, *([L] if L.shape[0] else [])))
     if scale is not None:
         G = scale[:, None, None] * G
     return E, G, H

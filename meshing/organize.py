@@ -814,7 +814,7 @@ def _criteria(
         np.sqrt(np.einsum("ij,ij->i", nf, nf) * np.einsum("ij,ij->i", gc, gc)), 1e-300
     )
     normal_fail = int((cosang < 1.0 - params.c_b * eps_hat).sum())
-    dmin, dmax = map_rows(lambda t: dihedral_extremes(P, t), T)
+    dmin, dmax = dihedral_extremes(P, T)
     sliver = dmin < params.sliver_angle
     needles = int((sliver & (_radius_edge(P, T) > params.needle_radius_edge)).sum())
     inverted = int((map_rows(lambda t: signed_volumes6(P, t), T) <= 0.0).sum())

@@ -59,6 +59,11 @@ def threads() -> int:
         if n < 1:
             raise ValueError(f"MESHGEN_THREADS must be a positive integer, got {env!r}")
         return n
+    return usable_cpus()
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask; the CPU count elsewhere)."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux

@@ -58,9 +58,15 @@ def dihedral_extremes(points: FloatArray, tets: IntArray) -> tuple[FloatArray, F
 
     returns : min (m,), max (m,)
     """
-    cosang = kernels.dihedral_cosines(_f64(points), _i64(tets))
-    dihedral = 180.0 - np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-    return dihedral.min(axis=1), dihedral.max(axis=1)
+    points = _f64(points)
+
+    def block(t):
+        cosang = kernels.dihedral_cosines(points, t)
+        dihedral = 180.0 - np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+        return dihedral.min(axis=1), dihedral.max(axis=1)
+
+    # row-wise: blocks of tets on both cores give the same bits (meshing.parallel)
+    return map_rows(block, _i64(tets))
 
 
 def _i64(a) -> np.ndarray:
@@ -127,7 +133,8 @@ def enters_tet(points: FloatArray, tets: IntArray, direction: FloatArray) -> Int
     direction : (n, 3) float, per vertex (the outward unit normal ghat)
     returns : (m, 4) bool
     """
-    return kernels.enters_tet(_f64(points), _i64(tets), _f64(direction))
+    points, direction = _f64(points), _f64(direction)
+    return map_rows(lambda t: kernels.enters_tet(points, t, direction), _i64(tets))
 
 
 def _enters_tet_numpy(points: FloatArray, tets: IntArray, direction: FloatArray) -> IntArray:
@@ -232,7 +239,7 @@ def sculpt_adjacency(
     ghat = gv / gvn[:, None]
     enters = np.ones((m, 4), dtype=bool)
     idx = np.flatnonzero(cand)
-    enters[idx] = map_rows(lambda t: enters_tet(points, t, ghat), T[idx])
+    enters[idx] = enters_tet(points, T[idx], ghat)
     # (m, 4): removing the tet would expose this vertex wrongly: deep with an outward
     # direction that misses the tet (D13), or deeper than EXPOSE_LIMIT M f whatever its
     # direction (a dent no later projection repairs without distortion)
@@ -240,7 +247,7 @@ def sculpt_adjacency(
 
     dmin, dmax = np.full(m, 90.0), np.full(m, 90.0)
     idx = np.flatnonzero(near)
-    dmin[idx], dmax[idx] = map_rows(lambda t: dihedral_extremes(points, t), T[idx])
+    dmin[idx], dmax[idx] = dihedral_extremes(points, T[idx])
     flat = (dmin < FLAT_MIN_DIHEDRAL) | (dmax > FLAT_MAX_DIHEDRAL)
 
     alive = np.ones(m, dtype=bool)

@@ -369,11 +369,9 @@ def _spawn(env: dict[str, str]) -> subprocess.Popen:
 
 def worker_threads(n: int) -> int:
     """Threads per worker process when ``n`` share this machine's usable CPUs (at least 1)."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
-    return max(1, cpus // max(n, 1))
+    from meshing.parallel import usable_cpus
+
+    return max(1, usable_cpus() // max(n, 1))
 
 
 def run_workers(
