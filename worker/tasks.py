@@ -368,6 +368,10 @@ def run_job(job_id: str, *, redis: Redis | None = None) -> dict[str, Any]:
         msg = f"the job needs more memory than the {settings.memory_limit_mb} MiB limit per job"
         return end("failed", _error("memory_limit", msg))
     except Exception as exc:
+        if any(isinstance(e, JobTimeoutException) for e in _chain(exc)):
+            # RQ's alarm landed while a compiled kernel ran beside a pool thread
+            # (meshing.parallel): CPython wraps it in a SystemError caused by it
+            return end("failed", _timeout(settings))
         if _out_of_memory(exc):  # native code (qhull, BLAS) reports a failed allocation
             log.exception("job %s: out of memory", job_id)
             msg = f"the job needs more memory than the {settings.memory_limit_mb} MiB limit per job"
@@ -387,21 +391,24 @@ OUT_OF_MEMORY_WORDS = (
 )
 
 
+def _chain(exc: BaseException | None, limit: int = 5):
+    """``exc`` and up to ``limit - 1`` of the exceptions that caused it."""
+    seen = 0
+    while exc is not None and seen < limit:
+        yield exc
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+
+
 def _out_of_memory(exc: BaseException) -> bool:
     """A failed allocation under another name (an error whose message says so, or a cause
     that is a MemoryError)."""
-    seen = 0
-    while exc is not None and seen < 5:
-        text = str(exc).lower()
-        if (
-            isinstance(exc, MemoryError)
-            or (isinstance(exc, OSError) and exc.errno == errno.ENOMEM)
-            or any(words in text for words in OUT_OF_MEMORY_WORDS)
-        ):
-            return True
-        exc = exc.__cause__ or exc.__context__
-        seen += 1
-    return False
+    return any(
+        isinstance(e, MemoryError)
+        or (isinstance(e, OSError) and e.errno == errno.ENOMEM)
+        or any(words in str(e).lower() for words in OUT_OF_MEMORY_WORDS)
+        for e in _chain(exc)
+    )
 
 
 def _timeout(settings: Settings) -> dict:
