@@ -237,32 +237,34 @@ def _det2(a, b, c, d):
 
 
 @nb.njit(**_JIT)
-def _orient_exact(P, i0, i1, i2, i3) -> int:
-    ux, uy, uz = _diff(P[i1, 0], P[i0, 0]), _diff(P[i1, 1], P[i0, 1]), _diff(P[i1, 2], P[i0, 2])
-    vx, vy, vz = _diff(P[i2, 0], P[i0, 0]), _diff(P[i2, 1], P[i0, 1]), _diff(P[i2, 2], P[i0, 2])
-    wx, wy, wz = _diff(P[i3, 0], P[i0, 0]), _diff(P[i3, 1], P[i0, 1]), _diff(P[i3, 2], P[i0, 2])
+def _orient_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz) -> int:
+    ux, uy, uz = _diff(bx, ax), _diff(by, ay), _diff(bz, az)
+    vx, vy, vz = _diff(cx, ax), _diff(cy, ay), _diff(cz, az)
+    wx, wy, wz = _diff(dx, ax), _diff(dy, ay), _diff(dz, az)
     d = _mul(ux, _det2(vy, vz, wy, wz))
     d = _add(d, _neg(_mul(uy, _det2(vx, vz, wx, wz))))
     d = _add(d, _mul(uz, _det2(vx, vy, wx, wy)))
     return _sign(d)
 
 
-@nb.njit(inline="always", **_JIT)
-def orient(P, i0, i1, i2, i3) -> int:
-    """Sign of ``det[p1 - p0, p2 - p0, p3 - p0]``, exact.
+# The predicates take coordinates, not an array and row indices: numba counts references to
+# arrays passed into a function (atomic increments and decrements, 20 % of the insertion time
+# when the in-sphere test took the points array), and it counts none for floats.
 
-    P : (n, 3) float64; i0..i3 : row indices
-    """
+
+@nb.njit(inline="always", **_JIT)
+def _orient(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz) -> int:
+    """Sign of ``det[b - a, c - a, d - a]``, exact."""
     # Shewchuk's orient3d(a, b, c, d) = det[a - d, b - d, c - d] = -det[b - a, c - a, d - a]
-    adx = P[i0, 0] - P[i3, 0]
-    bdx = P[i1, 0] - P[i3, 0]
-    cdx = P[i2, 0] - P[i3, 0]
-    ady = P[i0, 1] - P[i3, 1]
-    bdy = P[i1, 1] - P[i3, 1]
-    cdy = P[i2, 1] - P[i3, 1]
-    adz = P[i0, 2] - P[i3, 2]
-    bdz = P[i1, 2] - P[i3, 2]
-    cdz = P[i2, 2] - P[i3, 2]
+    adx = ax - dx
+    bdx = bx - dx
+    cdx = cx - dx
+    ady = ay - dy
+    bdy = by - dy
+    cdy = cy - dy
+    adz = az - dz
+    bdz = bz - dz
+    cdz = cz - dz
     bdxcdy = bdx * cdy
     cdxbdy = cdx * bdy
     cdxady = cdx * ady
@@ -280,24 +282,39 @@ def orient(P, i0, i1, i2, i3) -> int:
         return -1
     if -det > bound:
         return 1
-    return _orient_exact(P, i0, i1, i2, i3)
+    return _orient_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz)
 
 
 @nb.njit(**_JIT)
-def _insphere_exact(P, i0, i1, i2, i3, q) -> int:
-    rows = (i0, i1, i2, i3)
-    ex = []
-    ey = []
-    ez = []
-    lift = []
-    for r in rows:
-        x = _diff(P[r, 0], P[q, 0])
-        y = _diff(P[r, 1], P[q, 1])
-        z = _diff(P[r, 2], P[q, 2])
-        ex.append(x)
-        ey.append(y)
-        ez.append(z)
-        lift.append(_add(_add(_mul(x, x), _mul(y, y)), _mul(z, z)))
+def orient(P, i0, i1, i2, i3) -> int:
+    """Sign of ``det[p1 - p0, p2 - p0, p3 - p0]``, exact.
+
+    P : (n, 3) float64; i0..i3 : row indices
+    """
+    return _orient(
+        P[i0, 0],
+        P[i0, 1],
+        P[i0, 2],
+        P[i1, 0],
+        P[i1, 1],
+        P[i1, 2],
+        P[i2, 0],
+        P[i2, 1],
+        P[i2, 2],
+        P[i3, 0],
+        P[i3, 1],
+        P[i3, 2],
+    )
+
+
+@nb.njit(**_JIT)
+def _insphere_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, qx, qy, qz) -> int:
+    ex = [_diff(ax, qx), _diff(bx, qx), _diff(cx, qx), _diff(dx, qx)]
+    ey = [_diff(ay, qy), _diff(by, qy), _diff(cy, qy), _diff(dy, qy)]
+    ez = [_diff(az, qz), _diff(bz, qz), _diff(cz, qz), _diff(dz, qz)]
+    lift = [
+        _add(_add(_mul(ex[k], ex[k]), _mul(ey[k], ey[k])), _mul(ez[k], ez[k])) for k in range(4)
+    ]
     # det of the 4x4 [x y z lift] by the lift column: sum_k (-1)^(k+3) lift_k M_k, M_k the
     # 3x3 minor of the other three rows
     total = np.zeros(1)
@@ -317,54 +334,51 @@ def _insphere_exact(P, i0, i1, i2, i3, q) -> int:
 
 
 @nb.njit(inline="always", **_JIT)
-def insphere(P, i0, i1, i2, i3, q) -> int:
-    """+1 if point ``q`` is strictly inside the circumsphere of the positively oriented
-    tet ``(i0, i1, i2, i3)``, -1 if strictly outside, 0 on it; exact.
-
-    P : (n, 3) float64; indices are rows of P
-    """
-    ex = P[i0, 0] - P[q, 0]
-    bx = P[i1, 0] - P[q, 0]
-    cx = P[i2, 0] - P[q, 0]
-    dx = P[i3, 0] - P[q, 0]
-    ey = P[i0, 1] - P[q, 1]
-    by = P[i1, 1] - P[q, 1]
-    cy = P[i2, 1] - P[q, 1]
-    dy = P[i3, 1] - P[q, 1]
-    ez = P[i0, 2] - P[q, 2]
-    bz = P[i1, 2] - P[q, 2]
-    cz = P[i2, 2] - P[q, 2]
-    dz = P[i3, 2] - P[q, 2]
-    # Shewchuk's insphere(a, b, c, d, e) (a = row i0), positive inside for his orientation,
-    # which is the opposite of ours
-    aexbey = ex * by
-    bexaey = bx * ey
+def _insphere(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, qx, qy, qz) -> int:
+    """+1 if q is strictly inside the circumsphere of the positively oriented tet
+    ``(a, b, c, d)``, -1 if strictly outside, 0 on it; exact."""
+    ex = ax - qx
+    bx_ = bx - qx
+    cx_ = cx - qx
+    dx_ = dx - qx
+    ey = ay - qy
+    by_ = by - qy
+    cy_ = cy - qy
+    dy_ = dy - qy
+    ez = az - qz
+    bz_ = bz - qz
+    cz_ = cz - qz
+    dz_ = dz - qz
+    # Shewchuk's insphere(a, b, c, d, e), positive inside for his orientation, which is the
+    # opposite of ours
+    aexbey = ex * by_
+    bexaey = bx_ * ey
     ab = aexbey - bexaey
-    bexcey = bx * cy
-    cexbey = cx * by
+    bexcey = bx_ * cy_
+    cexbey = cx_ * by_
     bc = bexcey - cexbey
-    cexdey = cx * dy
-    dexcey = dx * cy
+    cexdey = cx_ * dy_
+    dexcey = dx_ * cy_
     cd = cexdey - dexcey
-    dexaey = dx * ey
-    aexdey = ex * dy
+    dexaey = dx_ * ey
+    aexdey = ex * dy_
     da = dexaey - aexdey
-    aexcey = ex * cy
-    cexaey = cx * ey
+    aexcey = ex * cy_
+    cexaey = cx_ * ey
     ac = aexcey - cexaey
-    bexdey = bx * dy
-    dexbey = dx * by
+    bexdey = bx_ * dy_
+    dexbey = dx_ * by_
     bd = bexdey - dexbey
-    abc = ez * bc - bz * ac + cz * ab
-    bcd = bz * cd - cz * bd + dz * bc
-    cda = cz * da + dz * ac + ez * cd
-    dab = dz * ab + ez * bd + bz * da
+    abc = ez * bc - bz_ * ac + cz_ * ab
+    bcd = bz_ * cd - cz_ * bd + dz_ * bc
+    cda = cz_ * da + dz_ * ac + ez * cd
+    dab = dz_ * ab + ez * bd + bz_ * da
     alift = ex * ex + ey * ey + ez * ez
-    blift = bx * bx + by * by + bz * bz
-    clift = cx * cx + cy * cy + cz * cz
-    dlift = dx * dx + dy * dy + dz * dz
+    blift = bx_ * bx_ + by_ * by_ + bz_ * bz_
+    clift = cx_ * cx_ + cy_ * cy_ + cz_ * cz_
+    dlift = dx_ * dx_ + dy_ * dy_ + dz_ * dz_
     det = (dlift * abc - clift * dab) + (blift * cda - alift * bcd)
-    aezp, bezp, cezp, dezp = abs(ez), abs(bz), abs(cz), abs(dz)
+    aezp, bezp, cezp, dezp = abs(ez), abs(bz_), abs(cz_), abs(dz_)
     aexbeyp, bexaeyp = abs(aexbey), abs(bexaey)
     bexceyp, cexbeyp = abs(bexcey), abs(cexbey)
     cexdeyp, dexceyp = abs(cexdey), abs(dexcey)
@@ -386,13 +400,39 @@ def insphere(P, i0, i1, i2, i3, q) -> int:
         return -1
     if -det > bound:
         return 1
-    return _insphere_exact(P, i0, i1, i2, i3, q)
+    return _insphere_exact(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz, qx, qy, qz)
+
+
+@nb.njit(**_JIT)
+def insphere(P, i0, i1, i2, i3, q) -> int:
+    """+1 if point ``q`` is strictly inside the circumsphere of the positively oriented
+    tet ``(i0, i1, i2, i3)``, -1 if strictly outside, 0 on it; exact.
+
+    P : (n, 3) float64; indices are rows of P
+    """
+    return _insphere(
+        P[i0, 0],
+        P[i0, 1],
+        P[i0, 2],
+        P[i1, 0],
+        P[i1, 1],
+        P[i1, 2],
+        P[i2, 0],
+        P[i2, 1],
+        P[i2, 2],
+        P[i3, 0],
+        P[i3, 1],
+        P[i3, 2],
+        P[q, 0],
+        P[q, 1],
+        P[q, 2],
+    )
 
 
 # --------------------------------------------------------------------- triangulation
 
 
-@nb.njit(inline="always", **_JIT)
+@nb.njit(**_JIT)
 def _conflict(P, tv, nbr, t, q, inf) -> bool:
     """Is the open circumball of tet ``t`` (finite or ghost) containing point ``q``?"""
     j = -1
@@ -410,13 +450,6 @@ def _conflict(P, tv, nbr, t, q, inf) -> bool:
         return o > 0
     f = nbr[t, j]
     return insphere(P, tv[f, 0], tv[f, 1], tv[f, 2], tv[f, 3], q) > 0
-
-
-@nb.njit(**_JIT)
-def _grow_int(a, size):
-    out = np.empty(max(2 * a.size, size), dtype=a.dtype)
-    out[: a.size] = a
-    return out
 
 
 @nb.njit(**_JIT)
@@ -460,72 +493,42 @@ def _first_tet(P, order):
     return -1, -1, -1, -1
 
 
+_DONE, _GROW_WORK, _GROW_TETS = 0, 1, 2
+
+
 @nb.njit(**_JIT)
-def _triangulate(P, order):
-    """Delaunay tetrahedralization of the points ``P[order]``, inserted in that order.
+def _insert(P, order, k0, tv, nbr, alive, mark, free, work, edge, head, hstamp, inserted, st):
+    """Insert the points ``order[k0:]`` into the triangulation held by the arrays, until
+    all are in or an array is too small for the next one.
 
-    P : (n, 3) float64; order : (m,) int64 distinct rows of P
-    returns : tets (k, 4) int64 positively oriented, neighbors (k, 4) int64 (-1 across the
-              convex hull), inserted (n,) bool (False: a duplicate, or not in ``order``)
+    The arrays are fixed for the whole call (the caller grows them): numba counts no
+    references to arrays in the loop that way.
+
+    tv, nbr : (cap, 4) int64 tet vertices (``n`` the vertex at infinity) and neighbours
+    alive : (cap,) bool; mark : (cap,) int64 cavity stamps; free : (cap,) int64 free slots
+    work : (5, w) int64 per-insertion scratch (stack, cavity, boundary tet, its face, new tet)
+    edge : (4, 3 w) int64 scratch for gluing the new tets (end, tet, face, next)
+    head, hstamp : (n + 1,) int64 edge lists by smaller end and their stamps
+    inserted : (n,) bool
+    st : (5,) int64 [top, nfree, last, stamp, rnd]: the state between calls (rnd the bits of
+         the walk's xorshift generator)
+    returns : (k, code): points ``order[:k]`` are done; code _DONE, _GROW_WORK (a cavity
+              outgrew ``work``) or _GROW_TETS (the star needs more tet slots)
     """
-    n = P.shape[0]
-    inf = n
+    inf = P.shape[0]
     m = order.size
-    inserted = np.zeros(n, dtype=np.bool_)
-    i0, i1, i2, i3 = _first_tet(P, order) if m >= 4 else (-1, -1, -1, -1)
-    if i0 < 0:
-        return np.empty((0, 4), np.int64), np.empty((0, 4), np.int64), inserted
-    if orient(P, i0, i1, i2, i3) < 0:
-        i0, i1 = i1, i0
-    cap = 7 * m + 64
-    tv = np.empty((cap, 4), dtype=np.int64)
-    nbr = np.empty((cap, 4), dtype=np.int64)
-    alive = np.zeros(cap, dtype=np.bool_)
-    mark = np.zeros(cap, dtype=np.int64)
-    free = np.empty(64, dtype=np.int64)
-    nfree = 0
-    tv[0, 0], tv[0, 1], tv[0, 2], tv[0, 3] = i0, i1, i2, i3
-    alive[0] = True
-    for i in range(4):
-        g = 1 + i
-        for p in range(4):
-            tv[g, p] = inf if p == i else tv[0, p]
-        # swap two finite positions: with the vertex at infinity outside, positive
-        a = 1 if i == 0 else 0
-        b = 2 if i <= 1 else 1
-        tv[g, a], tv[g, b] = tv[g, b], tv[g, a]
-        nbr[0, i] = g
-        nbr[g, i] = 0
-        for p in range(4):
-            if p != i:
-                for k in range(4):
-                    if tv[0, k] == tv[g, p]:
-                        nbr[g, p] = 1 + k
-        alive[g] = True
-    top = 5
-    for v in (i0, i1, i2, i3):
-        inserted[v] = True
-
-    # per-insertion work arrays
-    stack = np.empty(64, dtype=np.int64)
-    cav = np.empty(64, dtype=np.int64)
-    bt = np.empty(64, dtype=np.int64)
-    bi = np.empty(64, dtype=np.int64)
-    newt = np.empty(64, dtype=np.int64)
-    head = np.full(n + 1, -1, dtype=np.int64)
-    hstamp = np.zeros(n + 1, dtype=np.int64)
-    eb = np.empty(192, dtype=np.int64)
-    et = np.empty(192, dtype=np.int64)
-    ej = np.empty(192, dtype=np.int64)
-    enext = np.empty(192, dtype=np.int64)
-    last = 0
-    stamp = 0
-    rnd = np.uint64(88172645463325252)
-
-    for kk in range(m):
+    cap = tv.shape[0]
+    w = work.shape[1]
+    stack, cav, bt, bi, newt = work[0], work[1], work[2], work[3], work[4]
+    eb, et, ej, enext = edge[0], edge[1], edge[2], edge[3]
+    top, nfree, last, stamp = st[0], st[1], st[2], st[3]
+    rnd = np.uint64(st[4])
+    for kk in range(k0, m):
         q = order[kk]
         if inserted[q]:
             continue
+        qx, qy, qz = P[q, 0], P[q, 1], P[q, 2]
+        rnd0 = rnd  # a retry after growing the arrays walks the same way
         # ---- locate: visibility walk from `last`
         t = last
         if not alive[t]:
@@ -554,7 +557,23 @@ def _triangulate(P, order):
                 v1 = q if i == 1 else tv[t, 1]
                 v2 = q if i == 2 else tv[t, 2]
                 v3 = q if i == 3 else tv[t, 3]
-                if orient(P, v0, v1, v2, v3) < 0:
+                if (
+                    _orient(
+                        P[v0, 0],
+                        P[v0, 1],
+                        P[v0, 2],
+                        P[v1, 0],
+                        P[v1, 1],
+                        P[v1, 2],
+                        P[v2, 0],
+                        P[v2, 1],
+                        P[v2, 2],
+                        P[v3, 0],
+                        P[v3, 1],
+                        P[v3, 2],
+                    )
+                    < 0
+                ):
                     t = nbr[t, i]
                     moved = True
                     break
@@ -572,47 +591,65 @@ def _triangulate(P, order):
         while ns > 0:
             ns -= 1
             c = stack[ns]
-            if nc == cav.size:
-                cav = _grow_int(cav, nc + 1)
+            if nc == w:
+                st[0], st[1], st[2], st[3], st[4] = top, nfree, last, stamp, np.int64(rnd0)
+                return kk, _GROW_WORK
             cav[nc] = c
             nc += 1
             for i in range(4):
                 o = nbr[c, i]
                 if mark[o] == stamp:
                     continue
-                if mark[o] != -stamp and _conflict(P, tv, nbr, o, q, inf):
+                conflict = False
+                if mark[o] != -stamp:
+                    a0, a1, a2, a3 = tv[o, 0], tv[o, 1], tv[o, 2], tv[o, 3]
+                    if a0 != inf and a1 != inf and a2 != inf and a3 != inf:
+                        conflict = (
+                            _insphere(
+                                P[a0, 0],
+                                P[a0, 1],
+                                P[a0, 2],
+                                P[a1, 0],
+                                P[a1, 1],
+                                P[a1, 2],
+                                P[a2, 0],
+                                P[a2, 1],
+                                P[a2, 2],
+                                P[a3, 0],
+                                P[a3, 1],
+                                P[a3, 2],
+                                qx,
+                                qy,
+                                qz,
+                            )
+                            > 0
+                        )
+                    else:
+                        conflict = _conflict(P, tv, nbr, o, q, inf)
+                if conflict:
                     mark[o] = stamp
-                    if ns == stack.size:
-                        stack = _grow_int(stack, ns + 1)
+                    if ns == w:
+                        st[0], st[1], st[2], st[3], st[4] = top, nfree, last, stamp, np.int64(rnd0)
+                        return kk, _GROW_WORK
                     stack[ns] = o
                     ns += 1
                 else:
                     mark[o] = -stamp
-                    if nbnd == bt.size:
-                        bt = _grow_int(bt, nbnd + 1)
-                        bi = _grow_int(bi, nbnd + 1)
+                    if nbnd == w:
+                        st[0], st[1], st[2], st[3], st[4] = top, nfree, last, stamp, np.int64(rnd0)
+                        return kk, _GROW_WORK
                     bt[nbnd] = c
                     bi[nbnd] = i
                     nbnd += 1
+        if nbnd > nfree + cap - top:
+            st[0], st[1], st[2], st[3], st[4] = top, nfree, last, stamp, np.int64(rnd0)
+            return kk, _GROW_TETS
         # ---- star: a new tet on every boundary face
-        if newt.size < nbnd:
-            newt = _grow_int(newt, nbnd)
         for k in range(nbnd):
             if nfree > 0:
                 nfree -= 1
                 s = free[nfree]
             else:
-                if top == cap:
-                    cap2 = 2 * cap
-                    tv2 = np.empty((cap2, 4), dtype=np.int64)
-                    tv2[:cap] = tv
-                    nbr2 = np.empty((cap2, 4), dtype=np.int64)
-                    nbr2[:cap] = nbr
-                    alive2 = np.zeros(cap2, dtype=np.bool_)
-                    alive2[:cap] = alive
-                    mark2 = np.zeros(cap2, dtype=np.int64)
-                    mark2[:cap] = mark
-                    tv, nbr, alive, mark, cap = tv2, nbr2, alive2, mark2, cap2
                 s = top
                 top += 1
             newt[k] = s
@@ -630,21 +667,15 @@ def _triangulate(P, order):
                     nbr[o, p] = s
             alive[s] = True
             mark[s] = 0
-        # the cavity tets die (after the star read them)
+        # the cavity tets die (after the star read them); the free list holds distinct slots
+        # below top <= cap, so it never overflows
         for k in range(nc):
             c = cav[k]
             alive[c] = False
-            if nfree == free.size:
-                free = _grow_int(free, nfree + 1)
             free[nfree] = c
             nfree += 1
         # ---- glue the new tets along the edges of the boundary (two faces per edge)
         ne = 0
-        if eb.size < 3 * nbnd:
-            eb = _grow_int(eb, 3 * nbnd)
-            et = _grow_int(et, 3 * nbnd)
-            ej = _grow_int(ej, 3 * nbnd)
-            enext = _grow_int(enext, 3 * nbnd)
         for k in range(nbnd):
             s = newt[k]
             i = bi[k]
@@ -687,6 +718,88 @@ def _triangulate(P, order):
                     ne += 1
         inserted[q] = True
         last = newt[nbnd - 1]
+    st[0], st[1], st[2], st[3], st[4] = top, nfree, last, stamp, np.int64(rnd)
+    return m, _DONE
+
+
+@nb.njit(**_JIT)
+def _grown(a, rows):
+    """``a`` with its first axis grown to ``rows``, the new rows zero."""
+    shape = (rows,) + a.shape[1:]
+    out = np.zeros(shape, dtype=a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+@nb.njit(**_JIT)
+def _triangulate(P, order, work0=256, cap0=0):
+    """Delaunay tetrahedralization of the points ``P[order]``, inserted in that order.
+
+    P : (n, 3) float64; order : (m,) int64 distinct rows of P
+    work0, cap0 : first sizes of the scratch arrays and tet arrays (cap0 = 0: 7 m + 64); they
+              double as needed (the tests start them tiny)
+    returns : tets (k, 4) int64 positively oriented, neighbors (k, 4) int64 (-1 across the
+              convex hull), inserted (n,) bool (False: a duplicate, or not in ``order``)
+    """
+    n = P.shape[0]
+    inf = n
+    m = order.size
+    inserted = np.zeros(n, dtype=np.bool_)
+    i0, i1, i2, i3 = _first_tet(P, order) if m >= 4 else (-1, -1, -1, -1)
+    if i0 < 0:
+        return np.empty((0, 4), np.int64), np.empty((0, 4), np.int64), inserted
+    if orient(P, i0, i1, i2, i3) < 0:
+        i0, i1 = i1, i0
+    cap = 7 * m + 64 if cap0 <= 0 else max(cap0, 5)
+    tv = np.empty((cap, 4), dtype=np.int64)
+    nbr = np.empty((cap, 4), dtype=np.int64)
+    alive = np.zeros(cap, dtype=np.bool_)
+    mark = np.zeros(cap, dtype=np.int64)
+    free = np.empty(cap, dtype=np.int64)
+    tv[0, 0], tv[0, 1], tv[0, 2], tv[0, 3] = i0, i1, i2, i3
+    alive[0] = True
+    for i in range(4):
+        g = 1 + i
+        for p in range(4):
+            tv[g, p] = inf if p == i else tv[0, p]
+        # swap two finite positions: with the vertex at infinity outside, positive
+        a = 1 if i == 0 else 0
+        b = 2 if i <= 1 else 1
+        tv[g, a], tv[g, b] = tv[g, b], tv[g, a]
+        nbr[0, i] = g
+        nbr[g, i] = 0
+        for p in range(4):
+            if p != i:
+                for k in range(4):
+                    if tv[0, k] == tv[g, p]:
+                        nbr[g, p] = 1 + k
+        alive[g] = True
+    for v in (i0, i1, i2, i3):
+        inserted[v] = True
+
+    w = max(work0, 1)
+    work = np.empty((5, w), dtype=np.int64)
+    edge = np.empty((4, 3 * w), dtype=np.int64)
+    head = np.full(n + 1, -1, dtype=np.int64)
+    hstamp = np.zeros(n + 1, dtype=np.int64)
+    # top, nfree, last, stamp, the walk's random bits
+    st = np.array([5, 0, 0, 0, 88172645463325252], dtype=np.int64)
+    k = 0
+    while True:
+        k, code = _insert(
+            P, order, k, tv, nbr, alive, mark, free, work, edge, head, hstamp, inserted, st
+        )
+        if code == _DONE:
+            break
+        if code == _GROW_WORK:
+            w *= 2
+            work = np.empty((5, w), dtype=np.int64)
+            edge = np.empty((4, 3 * w), dtype=np.int64)
+        else:
+            cap *= 2
+            tv, nbr = _grown(tv, cap), _grown(nbr, cap)
+            alive, mark, free = _grown(alive, cap), _grown(mark, cap), _grown(free, cap)
+    top = st[0]
 
     # ---- the finite tets, renumbered
     new = np.full(top, -1, dtype=np.int64)

@@ -58,7 +58,7 @@ def test_predicates_are_exact(kind):
         P = _five_points(rng, kind)
         ro = _orient_ref(P, (0, 1, 2, 3))
         assert bw.orient(P, 0, 1, 2, 3) == ro
-        assert bw._orient_exact(P, 0, 1, 2, 3) == ro
+        assert bw._orient_exact(*P[:4].ravel()) == ro
         if ro < 0:
             P[[0, 1]] = P[[1, 0]]
         if ro == 0:
@@ -66,7 +66,7 @@ def test_predicates_are_exact(kind):
         rs = _insphere_ref(P, (0, 1, 2, 3), 4)
         zeros += rs == 0
         assert bw.insphere(P, 0, 1, 2, 3, 4) == rs
-        assert bw._insphere_exact(P, 0, 1, 2, 3, 4) == rs
+        assert bw._insphere_exact(*P.ravel()) == rs
     if kind == 2:
         assert zeros > 0  # the lattice did test the degenerate case
 
@@ -138,6 +138,21 @@ def test_cospherical_lattice_gives_a_valid_delaunay_tetrahedralization():
         tets, nbr = bw.tetrahedralize(P, seed=seed)
         _check_delaunay(P, tets, nbr)
         assert len(np.unique(tets)) == len(P)
+
+
+def test_arrays_that_start_tiny_grow_to_the_same_result():
+    # the insertion stops when a cavity outgrows its scratch arrays or the star needs more tet
+    # slots; the driver grows them and resumes: started at one scratch row and five tet slots,
+    # it grows many times and must give the same tets in the same order
+    P = bcc_lattice(np.array([0.0, 0.0, 0.0]), np.array([0.5, 0.4, 0.6]), 0.1)
+    P = np.concatenate([P, np.random.default_rng(5).random((400, 3))])
+    order = bw.insertion_order(P)
+    tets, nbr, inserted = bw._triangulate(P, order)
+    small = bw._triangulate(P, order, 1, 5)
+    assert np.array_equal(small[0], tets)
+    assert np.array_equal(small[1], nbr)
+    assert np.array_equal(small[2], inserted)
+    _check_delaunay(P, tets, nbr)
 
 
 def test_duplicates_are_skipped_and_degenerate_input_gives_nothing():
