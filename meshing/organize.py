@@ -79,6 +79,9 @@ class OrganizeParams:
     and go on for relax_iterations more iterations (up to refine_passes times)."""
     refine_tol: float = 0.08
     relax_iterations: int = 20
+    relax_stop_ok: bool = True
+    """End a relaxation at the first check that meets the criteria (a)-(d) at the halved
+    tolerance (the loop's own stop rule) instead of running all relax_iterations."""
     refine_passes: int = 2
     """How many times refine-and-relax may run: the relaxation after a refinement can cut a
     corner or an edge off again (measured on re-drawn seeds: D3, D5, D6 and D7 up to 0.19 h)."""
@@ -360,6 +363,13 @@ def organize(
                     # settling in after refinement: remember the state that fails the least
                     if crit.chi_ok and (relax_best is None or crit.failures < relax_best[0]):
                         relax_best = (crit.failures, P.copy())
+                    if params.relax_stop_ok and crit.ok and halved:
+                        # the refined state meets (a)-(d) at the halved tolerance: settled
+                        relax_best, relax_until, relax_verdict = (
+                            (crit.failures, P.copy()),
+                            k,
+                            "criteria",
+                        )
                 elif crit.ok:
                     if halved:
                         verdict = "criteria"
