@@ -693,6 +693,25 @@ def tet_edges(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 @nb.njit(**_JIT)
+def tet_edge_lengths(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """The lengths of :func:`tet_edges` alone.
+
+    returns : (m, 6)
+    """
+    m = tets.shape[0]
+    length = np.empty((m, 6))
+    for t in range(m):
+        for j in range(6):
+            a = tets[t, _EDGE[j, 0]]
+            b = tets[t, _EDGE[j, 1]]
+            e0 = points[b, 0] - points[a, 0]
+            e1 = points[b, 1] - points[a, 1]
+            e2 = points[b, 2] - points[a, 2]
+            length[t, j] = math.sqrt(_dot(e0, e1, e2, e0, e1, e2))
+    return length
+
+
+@nb.njit(**_JIT)
 def signed_volumes6(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """delaunay.signed_volumes6: ``det[p1 - p0, p2 - p0, p3 - p0]``.
 

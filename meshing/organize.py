@@ -259,6 +259,21 @@ def _radius_edge_numpy(points: FloatArray, tets: IntArray) -> FloatArray:
     return R / np.maximum(lmin, 1e-300)
 
 
+class ScaledSize:
+    """The local target ``M f(x) = scale * h(x)`` of the self-organization, callable on
+    ``(n, 3)`` points; ``constant`` is its value when the sizing is uniform (else None), so
+    that callers can skip the points where it would be evaluated."""
+
+    def __init__(self, sizing, scale: float) -> None:
+        self.sizing = sizing
+        self.scale = scale
+        # the same float as every entry of scale * sizing(x) when no field lowers h
+        self.constant = scale * sizing.h if getattr(sizing, "uniform", False) else None
+
+    def __call__(self, x: FloatArray) -> FloatArray:
+        return self.scale * self.sizing(x)
+
+
 def organize(
     f,
     sizing,
@@ -289,8 +304,7 @@ def organize(
         "criteria": 0.0,
     }
 
-    def size(x: FloatArray) -> FloatArray:
-        return params.f_scale * sizing(x)
+    size = ScaledSize(sizing, params.f_scale)
 
     t0 = time.perf_counter()
     P = initial_points(f, sizing, lo, hi, params, rng)
@@ -446,8 +460,11 @@ def organize(
         bmask = np.zeros(len(P), dtype=bool)
         bmask[faces.ravel()] = True
         bidx = np.flatnonzero(bmask)
-        rest_c = size(kernels.tet_centroids(P, T))
-        rest_e = size(0.5 * (P[edges[:, 0]] + P[edges[:, 1]]))
+        if size.constant is not None:
+            rest_c, rest_e = np.full(len(T), size.constant), np.full(len(edges), size.constant)
+        else:
+            rest_c = size(kernels.tet_centroids(P, T))
+            rest_e = size(0.5 * (P[edges[:, 0]] + P[edges[:, 1]]))
 
         def tet_forces(P=P, T=T, rest_c=rest_c):
             return edge_edge_force(P, T, rest_c), vertex_face_force(P, T, rest_c)

@@ -215,8 +215,13 @@ def sculpt_adjacency(
     dist_c = uc / np.maximum(gcn, 1e-300)
 
     # per-tet kernels in row blocks on both cores (meshing.parallel: the same bits)
-    elen, mids = map_rows(lambda t: kernels.tet_edges(points, t), T)  # (m, 6), (6 m, 3)
-    hmid = _f64(size(mids)).reshape(m, 6)
+    const = getattr(size, "constant", None)  # organize's ScaledSize: uniform sizing
+    if const is not None:
+        elen = map_rows(lambda t: kernels.tet_edge_lengths(points, t), T)  # (m, 6)
+        hmid = np.full((m, 6), const)
+    else:
+        elen, mids = map_rows(lambda t: kernels.tet_edges(points, t), T)  # (m, 6), (6 m, 3)
+        hmid = _f64(size(mids)).reshape(m, 6)
 
     gvn = np.maximum(_norm(gv), 1e-300)
     dv = uv / gvn  # signed distance estimate at the vertices

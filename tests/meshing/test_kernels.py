@@ -213,6 +213,7 @@ def test_geometry_kernels_bitwise(p):
     assert np.array_equal(length, np.sqrt(np.einsum("...i,...i->...", e, e)))
     ref = 0.5 * (q[:, EDGE_TABLE[:, 1]] + q[:, EDGE_TABLE[:, 0]])
     assert np.array_equal(mids, ref.reshape(-1, 3))
+    assert np.array_equal(kernels.tet_edge_lengths(p, t), length)
 
 
 def test_oriented_boundary_faces_from_neighbors():

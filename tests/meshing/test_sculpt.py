@@ -8,7 +8,9 @@ from meshing.delaunay import (
     oriented_boundary_faces,
     signed_volumes6,
 )
+from meshing.organize import ScaledSize
 from meshing.sculpt import SculptStats, dihedral_extremes, enters_tet, sculpt
+from meshing.sizing import SizingField
 
 
 class HalfSpace:
@@ -173,6 +175,28 @@ def test_lattice_in_a_ball_gives_a_closed_manifold():
     # an unorganized lattice: the sculpted body lies between the balls of radius 1 - h and 1.1
     vol = signed_volumes6(p, kept).sum() / 6
     assert 4 / 3 * np.pi * (1 - h) ** 3 < vol < 4 / 3 * np.pi * 1.1**3
+
+
+def test_uniform_size_shortcut_keeps_the_same_tets():
+    # organize's ScaledSize tells sculpting that the target is one constant, so the edge
+    # midpoints are never built or evaluated; the kept tets must be those of the plain call
+    h = 0.2
+    rng = np.random.default_rng(4)
+    p = rng.uniform(-1.3, 1.3, (3000, 3))
+    t, nbr = delaunay(p, neighbors=True)
+    ball = Balls([[0.0, 0.0, 0.0]], [1.0])
+    uv, gv = ball.eval(p)
+    scaled = ScaledSize(SizingField(h), 1.2)
+    assert scaled.constant is not None and (scaled(p) == scaled.constant).all()
+
+    def plain(x):
+        return 1.2 * SizingField(h)(x)
+
+    kept = sculpt(p, t, ball, scaled, 0.1, uv, gv, scaled(p), neighbors=nbr)
+    ref = sculpt(p, t, ball, plain, 0.1, uv, gv, plain(p), neighbors=nbr)
+    assert len(kept) > 1000 and np.array_equal(kept, ref)
+    # a field that lowers h somewhere: no constant
+    assert ScaledSize(SizingField(h, [(ball, 0.1, 0.3)]), 1.2).constant is None
 
 
 def test_repair_manifold_splits_pieces_touching_at_an_edge_or_a_vertex():
