@@ -46,6 +46,9 @@ _EPS = 2.0**-53
 _SPLITTER = 134217729.0  # 2^27 + 1
 _O3D_ERR = (7.0 + 56.0 * _EPS) * _EPS
 _ISP_ERR = (16.0 + 224.0 * _EPS) * _EPS
+MAX_POINTS = 100_000_000
+"""Most points :func:`tetrahedralize` takes: the tets (about 6.5 per point, slots for 7 per
+point and room to double) are numbered in int32."""
 _OTHER3 = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]], dtype=np.int64)
 
 # ----------------------------------------------------------------- expansion arithmetic
@@ -504,8 +507,8 @@ def _insert(P, order, k0, tv, nbr, alive, mark, free, work, edge, head, hstamp, 
     The arrays are fixed for the whole call (the caller grows them): numba counts no
     references to arrays in the loop that way.
 
-    tv, nbr : (cap, 4) int64 tet vertices (``n`` the vertex at infinity) and neighbours
-    alive : (cap,) bool; mark : (cap,) int64 cavity stamps; free : (cap,) int64 free slots
+    tv, nbr : (cap, 4) int32 tet vertices (``n`` the vertex at infinity) and neighbours
+    alive : (cap,) bool; mark : (cap,) int32 cavity stamps; free : (cap,) int32 free slots
     work : (5, w) int64 per-insertion scratch (stack, cavity, boundary tet, its face, new tet)
     edge : (4, 3 w) int64 scratch for gluing the new tets (end, tet, face, next)
     head, hstamp : (n + 1,) int64 edge lists by smaller end and their stamps
@@ -751,11 +754,13 @@ def _triangulate(P, order, work0=256, cap0=0):
     if orient(P, i0, i1, i2, i3) < 0:
         i0, i1 = i1, i0
     cap = 7 * m + 64 if cap0 <= 0 else max(cap0, 5)
-    tv = np.empty((cap, 4), dtype=np.int64)
-    nbr = np.empty((cap, 4), dtype=np.int64)
+    # int32 slots and stamps: half the memory traffic of int64 (the tets of a million-tet
+    # mesh take 80 MB as int64, far beyond the caches)
+    tv = np.empty((cap, 4), dtype=np.int32)
+    nbr = np.empty((cap, 4), dtype=np.int32)
     alive = np.zeros(cap, dtype=np.bool_)
-    mark = np.zeros(cap, dtype=np.int64)
-    free = np.empty(cap, dtype=np.int64)
+    mark = np.zeros(cap, dtype=np.int32)
+    free = np.empty(cap, dtype=np.int32)
     tv[0, 0], tv[0, 1], tv[0, 2], tv[0, 3] = i0, i1, i2, i3
     alive[0] = True
     for i in range(4):
@@ -878,5 +883,7 @@ def tetrahedralize(points: FloatArray, seed: int = 0) -> tuple[IntArray, IntArra
         raise ValueError(f"points must have shape (n, 3), got {P.shape}")
     if not np.isfinite(P).all():
         raise ValueError("points must be finite")
+    if len(P) > MAX_POINTS:
+        raise ValueError(f"at most {MAX_POINTS} points (int32 tet slots), got {len(P)}")
     tets, nbrs, _ = _triangulate(P, insertion_order(P, seed))
     return tets, nbrs

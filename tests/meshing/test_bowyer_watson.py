@@ -172,6 +172,12 @@ def test_duplicates_are_skipped_and_degenerate_input_gives_nothing():
         bw.tetrahedralize(np.r_[P, [[np.nan, 0, 0]]])
 
 
+def test_more_points_than_int32_slots_allow_are_refused(monkeypatch):
+    monkeypatch.setattr(bw, "MAX_POINTS", 299)
+    with pytest.raises(ValueError, match="at most 299 points"):
+        bw.tetrahedralize(np.random.default_rng(8).random((300, 3)))
+
+
 def test_far_and_clustered_points():
     # tiny clusters far apart: large and small circumspheres, long walks
     rng = np.random.default_rng(11)
