@@ -80,8 +80,14 @@ class OrganizeParams:
     refine_tol: float = 0.08
     relax_iterations: int = 20
     relax_stop_ok: bool = True
-    """End a relaxation at the first check that meets the criteria (a)-(d) at the halved
-    tolerance (the loop's own stop rule) instead of running all relax_iterations."""
+    """End a relaxation at the first check after relax_min iterations that meets the criteria
+    (a)-(d) at the halved tolerance (the loop's own stop rule) instead of running all
+    relax_iterations. Measured over seeds 0-4 of D1-D7: the same 31 of 35 runs meet every
+    bar; D4 takes 10-30 fewer iterations and D7 up to 20, D1 from 2 more to 17 fewer; D7's
+    worst minimum dihedral went from 19.1 to 20.3 degrees."""
+    relax_min: int = 10
+    """Ending at the first check that met the criteria (relax_min = 0) left the inserted
+    vertices unsettled: D7 seed 4 came out at 14.6 degrees, D4 seed 4 at 18.1 (28.4 before)."""
     refine_passes: int = 2
     """How many times refine-and-relax may run: the relaxation after a refinement can cut a
     corner or an edge off again (measured on re-drawn seeds: D3, D5, D6 and D7 up to 0.19 h)."""
@@ -377,7 +383,8 @@ def organize(
                     # settling in after refinement: remember the state that fails the least
                     if crit.chi_ok and (relax_best is None or crit.failures < relax_best[0]):
                         relax_best = (crit.failures, P.copy())
-                    if params.relax_stop_ok and crit.ok and halved:
+                    settled = k - (relax_until - params.relax_iterations) >= params.relax_min
+                    if params.relax_stop_ok and settled and crit.ok and halved:
                         # the refined state meets (a)-(d) at the halved tolerance: settled
                         relax_best, relax_until, relax_verdict = (
                             (crit.failures, P.copy()),
