@@ -383,10 +383,14 @@ def nonmanifold_edge_fans(
     bad = key[counts > 2]
     if len(bad) == 0:
         return out
-    # the tets of each vertex, in increasing order
-    order = np.argsort(tets.ravel(), kind="stable")
-    start = np.concatenate([[0], np.cumsum(np.bincount(tets.ravel(), minlength=n_points))])
-    tet_of = order // 4
+    # the tets of each end of a bad edge, in increasing order (only the tets at those ends:
+    # sorting all of a million-tet mesh's corners took 0.2 s a round)
+    ends = np.unique(np.concatenate([bad // n_points, bad % n_points]))
+    sub = np.flatnonzero(np.isin(tets, ends).any(axis=1))
+    corners = tets[sub].ravel()
+    order = np.argsort(corners, kind="stable")
+    start = np.concatenate([[0], np.cumsum(np.bincount(corners, minlength=n_points))])
+    tet_of = sub[order // 4]
     for k in bad:
         a, b = divmod(int(k), n_points)
         ts = np.intersect1d(
@@ -430,7 +434,10 @@ def repair_manifold(
             groups = nonmanifold_vertex_fans(tets, n, bnd)
         else:
             break
-        vol = _tet_volumes(points, tets)
+        # the volumes of the tets in the fans only (all of a million-tet mesh: 0.5 s a round)
+        vol = np.zeros(len(tets))
+        some = np.unique(np.concatenate([t for pieces in groups for t in pieces]))
+        vol[some] = _tet_volumes(points, tets[some])
         drop = np.zeros(len(tets), dtype=bool)
         for pieces in groups:
             smallest = min(pieces, key=lambda t: vol[t].sum())
