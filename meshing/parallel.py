@@ -118,6 +118,8 @@ def map_rows(fn: Callable[..., Any], x: np.ndarray, *args: Any, block: int | Non
 
     block : rows per block (default :data:`BLOCK`)
     """
+    if x.shape[0] <= (BLOCK if block is None else block):
+        return fn(x, *args)  # one block: no overhead for one point (a per-point callback)
     return map_blocks(fn, (x,), *args, block=block)
 
 
