@@ -6,6 +6,7 @@ Usage::
     python bench/seeds.py                     # D1-D7 at seeds 0-4, two runs at a time
     python bench/seeds.py --seeds 3 D4 D6     # some cases, seeds 0-2
     python bench/seeds.py --jobs 1            # one run at a time
+    python bench/seeds.py --keep D1 D4        # rerun D1 and D4, keep the other cases' rows
 
 The seed places the initial lattice (and its jitter), so each seed is another draw of the
 self-organization: "different seeds, same quality within noise" (issue 2) holds when every
@@ -86,17 +87,33 @@ def run_case(case: str, seed: int, bench_dir: Path) -> dict:
     return row
 
 
-def section(rows: list[dict], seeds: list[int], jobs: int) -> list[str]:
-    """The markdown section: one line per run, then the count of runs meeting every bar."""
-    ok = [r for r in rows if not failures(r)]
+def section(
+    rows: list[dict], seeds: list[int], jobs: int, kept: list[dict] | None = None
+) -> list[str]:
+    """The markdown section: one line per run, then the count of runs meeting every bar.
+
+    kept : rows of other cases taken over from an earlier run (``--keep``), listed with them
+    """
+    kept = kept or []
+    ok = [r for r in rows + kept if not failures(r)]
     lines = [
         START,
         "",
         "## Seeds (issue 2: different seeds, same quality)",
         "",
-        f"Written by `python bench/seeds.py` on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
+        f"Written by `python bench/seeds.py` on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
+        f"{' at ' + bench_compare._commit() if bench_compare._commit() else ''}, "
         f"seeds {seeds[0]}-{seeds[-1]}, {jobs} run(s) at a time (wall times shared the machine).",
         f"Machine: {bench_run.machine()}.",
+    ]
+    if kept:
+        cases = sorted({r["case"] for r in kept})
+        when = sorted({r.get("written", "an earlier run") for r in kept})
+        lines.append(
+            f"The rows of {', '.join(cases)} are kept from {'; '.join(when)} (`--keep`, "
+            "`bench/seeds.json`)."
+        )
+    lines += [
         "",
         "Each run is judged by issue 2's bars on the self-organized mesh (two-sided distance,",
         "recovery, ...) and by issue 3's on the final one (angles; recovery not lower than",
@@ -106,7 +123,7 @@ def section(rows: list[dict], seeds: list[int], jobs: int) -> list[str]:
         "recovered % before -> after | wall s | bars missed |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in sorted(rows, key=lambda r: (r["case"], r["seed"])):
+    for r in sorted(rows + kept, key=lambda r: (r["case"], r["seed"])):
         if "error" in r:
             lines.append(f"| {r['case']} | {r['seed']} | | | | | | | error: {r['error']} |")
             continue
@@ -118,7 +135,7 @@ def section(rows: list[dict], seeds: list[int], jobs: int) -> list[str]:
             f"{b['two_sided_h']:.3f} | {b['recovered_pct']:.2f} -> {r['recovered_pct']:.2f} | "
             f"{r['wall_s']:.1f} | {', '.join(miss) if miss else '-'} |"
         )
-    lines += ["", f"Runs meeting every bar: {len(ok)} of {len(rows)}.", "", END]
+    lines += ["", f"Runs meeting every bar: {len(ok)} of {len(rows) + len(kept)}.", "", END]
     return lines
 
 
@@ -134,21 +151,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time (default 2)")
     ap.add_argument("--bench-dir", type=Path, default=bench_run.DEFAULT_BENCH)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "RESULTS.md")
+    ap.add_argument(
+        "--keep",
+        action="store_true",
+        help="keep the rows of the cases not run now from seeds.json next to --out",
+    )
     args = ap.parse_args(argv)
     cases = args.cases or sorted(p.stem for p in args.bench_dir.glob("D*.json"))
     seeds = list(range(args.seeds))
+    store = args.out.parent / "seeds.json"
+    kept = []
+    if args.keep and store.exists():
+        kept = [r for r in json.loads(store.read_text()) if r["case"] not in cases]
+    written = f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
+    if bench_compare._commit():
+        written += f" at {bench_compare._commit()}"
     todo = [(c, s) for s in seeds for c in cases]
     rows = []
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         for row in pool.map(lambda cs: run_case(cs[0], cs[1], args.bench_dir), todo):
+            row["written"] = written
             rows.append(row)
             miss = failures(row)
             sys.stderr.write(
                 f"{row['case']} seed {row['seed']}: {'ok' if not miss else ', '.join(miss)}\n"
             )
-    write_section(section(rows, seeds, args.jobs), args.out)
-    (args.out.parent / "seeds.json").write_text(json.dumps(rows, indent=1))
-    return 0 if all(not failures(r) for r in rows) else 1
+    write_section(section(rows, seeds, args.jobs, kept), args.out)
+    store.write_text(json.dumps(rows + kept, indent=1))
+    return 0 if all(not failures(r) for r in rows + kept) else 1
 
 
 if __name__ == "__main__":

@@ -81,3 +81,16 @@ def test_section_lists_every_run_and_counts_those_within_the_bars(seeds, tmp_pat
     text = out.read_text()
     assert text.startswith("# Benchmark results") and text.count(seeds.START) == 1
     assert "Runs meeting every bar: 1 of 1." in text
+
+
+def test_kept_rows_of_other_cases_are_listed_counted_and_named(seeds):
+    # --keep: a rerun of D1 keeps the earlier rows of D2 (one of them missing a bar)
+    new = [_row(case="D1", seed=0, written="2026-12-22 02:00 UTC at abc1234")]
+    kept = [_row(seed=0, written="2026-12-21 01:00 UTC at 1234abc"), _row(seed=1)]
+    kept[1]["dihedral_min_deg"] = 17.0
+    lines = seeds.section(new, [0, 1], 2, kept)
+    text = "\n".join(lines)
+    assert "Runs meeting every bar: 2 of 3." in text
+    assert "The rows of D2 are kept from 2026-12-21 01:00 UTC at 1234abc; an earlier run" in text
+    body = [ln.split("|")[1:3] for ln in lines if ln.startswith("| D")]
+    assert body == [[" D1 ", " 0 "], [" D2 ", " 0 "], [" D2 ", " 1 "]]
