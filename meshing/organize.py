@@ -459,6 +459,12 @@ def organize(
                         len(new),
                         len(snap_idx),
                     )
+                    if progress is not None:
+                        progress(
+                            k + 1,
+                            params.max_iterations,
+                            _progress_stats(P, T, fmax, min_dih, eps_hat),
+                        )
                     continue
             converged, stop = relax_verdict == "criteria", relax_verdict
             break
