@@ -126,6 +126,12 @@ class OrganizeParams:
     it; 30 gives the same meshes 10-20 iterations sooner. 20 is too short: D7 stopped at 68 from
     a minimum of 11 at iteration 47 (50 finds 8 at 80), its mesh came out worse (max dihedral
     149.8 instead of 145.5 degrees, two-sided distance 0.137 h instead of 0.119 h)."""
+    stuck_checks: int = 8
+    """Take the stagnation path before the patience runs out when every boundary vertex failing
+    (b) or (c) (the vertices of the faces failing (6)) has failed at each of the last
+    stuck_checks checks, one iteration apart: a defect the forces hold in place (D1: the same
+    14 vertices from iteration 85 to 115, which the refinement mends at once). When the
+    refinement has nothing to add there, the loop goes on (0: off)."""
 
 
 @dataclass
@@ -330,6 +336,7 @@ def organize(
     best_failures, best_at, P_best = None, 0, None
     refined, snapped, relax_until, relax_verdict, relax_best = 0, 0, None, None, None
     relax_passes = 1
+    stuck: list[tuple[int, IntArray]] = []  # (iteration, failing vertices) of the last checks
     criteria: list[Criteria] = []
     sstats = SculptStats()
     P_tri: FloatArray | None = None
@@ -372,7 +379,7 @@ def organize(
             edges, _ = unique_edges(T, len(P), inverse=False)
             if check_now:
                 t0 = time.perf_counter()
-                crit = _criteria(
+                crit, failing = _criteria(
                     k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target, edges, T_nbr
                 )
                 criteria.append(crit)
@@ -399,28 +406,43 @@ def organize(
                         halved = True
                         best_failures = None  # the halved tolerance starts a new count
                 if verdict is None and relax_until is None:
+                    held = _stuck(stuck, k, failing, params.stuck_checks)
                     if crit.chi_ok and (best_failures is None or crit.failures < best_failures):
                         best_failures, best_at, P_best = crit.failures, k, P.copy()
                     elif crit.chi_ok and k - best_at >= params.patience:
                         verdict = "stagnation"
+                    elif crit.chi_ok and held:
+                        verdict = "stuck"
+                        log.info(
+                            "the same %d boundary vertices failed the last %d checks",
+                            len(failing),
+                            params.stuck_checks,
+                        )
                 if verdict is not None and relax_until is None:
-                    if verdict == "stagnation":
-                        P = P_best  # go on from the positions that failed the least
+                    # go on from the positions that failed the least, or from the state that
+                    # met the criteria (triangulated: its boundary faces are at hand)
+                    start = P if verdict == "criteria" else P_best
                     new, snap_idx = np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
                     if params.refine and verdict == "criteria":
-                        # P is the triangulated state: its boundary faces are at hand
                         new, snap_idx, snap_x = _refinement_points(
                             P, faces, f, size, params.refine_tol
                         )
                     elif params.refine:
                         new, snap_idx, snap_x = _surface_refinement(
-                            P, f, size, eps_hat, sizing, params, sstats
+                            start, f, size, eps_hat, sizing, params, sstats
                         )
                     if len(new) == 0 and len(snap_idx) == 0:
-                        converged, stop = verdict == "criteria", verdict
-                        break
+                        if verdict == "stuck":
+                            # nothing to mend there: wait for the patience after all
+                            verdict = None
+                            stuck.clear()
+                        else:
+                            P = start
+                            converged, stop = verdict == "criteria", verdict
+                            break
+                if verdict is not None and relax_until is None:
                     # vertices where the surface is still missed; let them settle in
-                    P = _apply_refinement(P, new, snap_idx, snap_x)
+                    P = _apply_refinement(start, new, snap_idx, snap_x)
                     refined += len(new)
                     snapped += len(snap_idx)
                     P_tri = None
@@ -586,7 +608,7 @@ def organize(
         refined += len(new)
         snapped += len(snap_idx)
         final_refined += len(new) + len(snap_idx)
-    criteria.append(_criteria(k + 1, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target))
+    criteria.append(_criteria(k + 1, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target)[0])
 
     # Drop orphans and re-index.
     used = np.unique(T)
@@ -835,31 +857,53 @@ def _refinement_points(
     return x[taken], snap_idx, snap_x
 
 
+def _stuck(history: list, k: int, failing: IntArray, checks: int) -> bool:
+    """Record this check's failing boundary vertices in ``history`` (kept to the last
+    ``checks``, one iteration apart) and say whether every one of them failed at all of them.
+
+    history : list of (iteration, (j,) int sorted vertex ids), updated in place
+    """
+    if checks <= 0:
+        return False
+    if history and history[-1][0] != k - 1:
+        history.clear()  # checks further apart: a gap in the record
+    history.append((k, failing))
+    del history[:-checks]
+    if len(history) < checks or len(failing) == 0:
+        return False
+    return all(np.isin(failing, ids, assume_unique=True).all() for _, ids in history[:-1])
+
+
 def _criteria(
     k, P, T, faces, f, uv, gv, sv, eps_hat, params, chi_target, edges=None, neighbors=None
-) -> Criteria:
+) -> tuple[Criteria, IntArray]:
     """Evaluate the termination criteria (a)-(d) of ALGORITHM.md section 6.
 
     edges, neighbors : the unique edges and the face adjacency of T, when at hand
+    returns : the criteria, and the sorted ids of the boundary vertices failing (5) or lying on
+    a face failing (6)
     """
     n = len(P)
     chi = _solid_euler(T, n, edges, neighbors)
     bverts = np.unique(faces)
     gn = np.sqrt(np.einsum("ij,ij->i", gv, gv))
-    prox_fail = int((np.abs(uv[bverts]) > eps_hat * sv[bverts] * gn[bverts]).sum())
+    prox_bad = np.abs(uv[bverts]) > eps_hat * sv[bverts] * gn[bverts]
+    prox_fail = int(prox_bad.sum())
     pa, pb, pc = P[faces[:, 0]], P[faces[:, 1]], P[faces[:, 2]]
     nf = np.cross(pb - pa, pc - pa)
     _, gc = f.eval((pa + pb + pc) / 3.0)
     cosang = np.einsum("ij,ij->i", nf, gc) / np.maximum(
         np.sqrt(np.einsum("ij,ij->i", nf, nf) * np.einsum("ij,ij->i", gc, gc)), 1e-300
     )
-    normal_fail = int((cosang < 1.0 - params.c_b * eps_hat).sum())
+    normal_bad = cosang < 1.0 - params.c_b * eps_hat
+    normal_fail = int(normal_bad.sum())
+    failing = np.union1d(bverts[prox_bad], faces[normal_bad].ravel())
     dmin, dmax = dihedral_extremes(P, T)
     sliver = dmin < params.sliver_angle
     needles = int((sliver & (_radius_edge(P, T) > params.needle_radius_edge)).sum())
     inverted = int((map_rows(lambda t: signed_volumes6(P, t), T) <= 0.0).sum())
     n_sliver = int(sliver.sum())
-    return Criteria(
+    crit = Criteria(
         iteration=k,
         chi=chi,
         chi_ok=chi_target is None or chi == chi_target,
@@ -876,3 +920,4 @@ def _criteria(
         min_dihedral=float(dmin.min()),
         max_dihedral=float(dmax.max()),
     )
+    return crit, failing

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial import ConvexHull
 
 from meshing.implicit.primitives import Sphere
@@ -167,3 +168,113 @@ def test_refinement_takes_the_surface_point_under_a_face_bridging_a_concave_edge
     assert len(under) == 1  # the centroid (0.4, 0.2, 0.2) projected onto the step
     # it lies on the step's triangle: the distance to the mesh alone would not have taken it
     assert _distance_to_triangles(new[under], p, faces, k=2)[0] < 0.08 * 0.5
+
+
+def test_stuck_needs_every_failing_vertex_at_each_of_the_last_checks():
+    from meshing.organize import _stuck
+
+    ids = np.array([3, 5, 9])
+    h: list = []
+    # seven checks one iteration apart: not yet eight
+    assert not any(_stuck(h, k, ids, 8) for k in range(10, 17))
+    assert _stuck(h, 17, ids, 8)
+    # fewer failures, all of them among the earlier ones: still held
+    assert _stuck(h, 18, np.array([5, 9]), 8)
+    # a vertex that did not fail before: not held (a defect that moves)
+    assert not _stuck(h, 19, np.array([5, 9, 11]), 8)
+    # ... and not again until vertex 11 has failed at eight checks in a row
+    assert not any(_stuck(h, k, np.array([5, 11]), 8) for k in range(20, 26))
+    assert _stuck(h, 26, np.array([5, 11]), 8)
+    # a gap between checks clears the record
+    assert not _stuck(h, 30, np.array([5, 11]), 8)
+    assert len(h) == 1
+    # nothing failing is never held; 0 turns the rule off
+    h = []
+    assert not any(_stuck(h, k, np.zeros(0, dtype=np.int64), 8) for k in range(20))
+    assert not any(_stuck([], k, ids, 0) for k in range(20))
+
+
+def test_criteria_return_the_failing_boundary_vertices():
+    from meshing.delaunay import boundary_face_mask, delaunay, oriented_boundary_faces
+    from meshing.organize import _criteria
+
+    sphere = Sphere([0, 0, 0], 1.0)
+    p = np.concatenate([icosahedron(), [[0.0, 0.0, 0.0]]])
+    params = OrganizeParams()
+
+    def check(P):
+        T = delaunay(P)
+        faces, _ = oriented_boundary_faces(T, boundary_face_mask(T, len(P)))
+        uv, gv = sphere.eval(P)
+        return _criteria(3, P, T, faces, sphere, uv, gv, np.ones(len(P)), 0.05, params, 1)
+
+    crit, failing = check(p)
+    assert crit.proximity_fail == 0 and crit.normal_fail == 0 and len(failing) == 0
+    # vertex 0 lifted off the sphere: it fails (5), and its five faces tilt and fail (6)
+    q = p.copy()
+    q[0] *= 1.5
+    crit, failing = check(q)
+    ring = np.flatnonzero(np.abs(np.linalg.norm(p[:12] - p[0], axis=1) - 1.0515) < 0.01)
+    assert len(ring) == 5
+    assert crit.proximity_fail == 1 and crit.normal_fail == 5
+    np.testing.assert_array_equal(failing, np.concatenate([[0], ring]))
+
+
+def _d1(h: float, seed: int) -> dict:
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "examples" / "D1.json"
+    job = json.loads(path.read_text())
+    job["sizing"]["h"] = h
+    job["options"] = {"seed": seed, "optimize": False}
+    return job
+
+
+def _held(caplog, job):
+    import logging
+
+    from meshing import generate
+
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="meshing.organize"):
+        result = generate(job)
+    held = [
+        r.getMessage()
+        for r in caplog.records
+        if "boundary vertices failed the last" in r.getMessage()
+    ]
+    return result, held
+
+
+def test_a_defect_held_in_place_is_refined_before_the_patience_runs_out(caplog):
+    """D1 (cube and ball) at h = 0.2, seed 1: the same few boundary vertices keep failing the
+    normal criterion; the loop refines there after eight checks instead of waiting out the
+    patience (30 iterations), and the relaxation then meets the criteria."""
+    result, held = _held(caplog, _d1(0.2, 1))
+    assert len(held) == 1 and "the last 8 checks" in held[0], held
+    org = result.report["stages"]["organize"]
+    assert org["converged"] and org["stop"] == "criteria" and org["refined_vertices"] > 0
+
+
+@pytest.mark.slow
+def test_refining_a_held_defect_early_saves_iterations_not_quality(caplog, monkeypatch):
+    import functools
+
+    import meshing.organize
+
+    fast, held = _held(caplog, _d1(0.2, 1))
+    assert held
+    monkeypatch.setattr(
+        meshing.organize,
+        "OrganizeParams",
+        functools.partial(meshing.organize.OrganizeParams, stuck_checks=0),
+    )
+    slow, held0 = _held(caplog, _d1(0.2, 1))
+    assert not held0
+    org, org0 = fast.report["stages"]["organize"], slow.report["stages"]["organize"]
+    assert org["converged"] and org0["converged"]
+    assert org["iterations"] <= org0["iterations"] - 15
+    for rep in (fast.report, slow.report):
+        assert rep["boundary_closed"] and rep["boundary_manifold"]
+        assert rep["boundary_euler"] == 2 and rep["n_inverted_tets"] == 0
