@@ -133,7 +133,7 @@ def run_child(case: str, h: float, bench_dir: Path) -> dict:
         "retriangulations": org.get("retriangulations"),
         "stop": org.get("stop"),
         "vm_hwm_mb": hwm / 1024.0,
-        "peak_mb_per_vertex": rep.get("peak_mb_per_vertex"),
+        "peak_rss_kb_per_vertex": rep.get("peak_rss_kb_per_vertex"),
     }
 
 
@@ -256,25 +256,34 @@ def table(data: dict) -> str:
         "",
         f"`python bench/scale.py` ({meta['date']}, commit {meta['commit']}"
         + (f" with uncommitted changes in {', '.join(meta['dirty'])}" if meta.get("dirty") else "")
+        + (
+            f"; sizes re-measured with `--only` on {meta['remeasured']}, each row's commit in "
+            "its last column"
+            if meta.get("remeasured")
+            else ""
+        )
         + f"): {data['case']} "
         f"at h = {data['h0']:g} / 2^(k/3), each size in its own process through "
         "`meshing.generate` (default options, so optimized; only `sizing.h` overridden). "
         f"Machine: {meta['machine']}; the {meta['cores']} cores are shared with other agents' "
         f"runs, load average {meta['load_start']:.1f} at the start, {meta['load_end']:.1f} at "
-        "the end, so wall times carry their load. Peak MB is the child's max RSS (`os.wait4`).",
+        "the end, so wall times carry their load. Peak MB is the child's max RSS (`os.wait4`), "
+        "kB / vertex that peak over the final vertices.",
         "",
-        "| h | vertices | tets | wall s | CPU s | peak MB | min / max dihedral | "
+        "| h | vertices | tets | wall s | CPU s | peak MB | kB / vertex | min / max dihedral | "
         "stages s | organize's largest steps s | load before / after | commit |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r.get("status") != "ok":
             why = r.get("reason") or r.get("error") or r.get("status")
-            lines.append(f"| {r['h']:g} | | | | | | not run: {why} | | | | |")
+            lines.append(f"| {r['h']:g} | | | | | | | not run: {why} | | | | |")
             continue
+        per_vertex = 1024.0 * r["peak_mb"] / max(r["n_vertices"], 1)
         lines.append(
             f"| {r['h']:g} | {r['n_vertices']} | {r['n_tets']} | {r['wall_s']:.0f} | "
-            f"{r['cpu_s']:.0f} | {r['peak_mb']:.0f} | {r['dihedral_min_deg']:.1f} / "
+            f"{r['cpu_s']:.0f} | {r['peak_mb']:.0f} | {per_vertex:.1f} | "
+            f"{r['dihedral_min_deg']:.1f} / "
             f"{r['dihedral_max_deg']:.1f} | {_stage_cell(r)} | {_organize_cell(r)} | "
             f"{_load_cell(r)} | {r.get('commit') or meta['commit']} |"
         )

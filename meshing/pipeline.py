@@ -9,6 +9,7 @@ Stages, each reported through the ``progress`` callback:
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -217,6 +218,22 @@ def _data_report(f) -> list[dict[str, Any]]:
     return out
 
 
+def peak_rss_mb() -> float | None:
+    """The peak resident memory of this process so far, in MB (``getrusage``'s ``ru_maxrss``;
+    None where the platform has no ``resource`` module).
+
+    It includes the interpreter and the imports (about 150 MB with numba's kernels loaded), and
+    in a long-lived process it is the peak of all jobs so far; a worker's job runs in a fresh
+    work horse, forked from the worker, so there it is that job's peak plus the worker's pages.
+    """
+    try:
+        import resource
+    except ImportError:
+        return None
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / (1024.0 * 1024.0) if sys.platform == "darwin" else kb / 1024.0  # macOS: bytes
+
+
 def generate(
     job: MeshJob | dict | str | Path,
     progress: Callable[[Progress], None] | None = None,
@@ -349,6 +366,9 @@ def generate(
     rep = report.model_dump(mode="json")
     rep["stages"]["report"] = {"time_s": time.perf_counter() - t0}
     rep["time_total_s"] = time.perf_counter() - t_start
+    peak = peak_rss_mb()
+    rep["peak_rss_mb"] = peak
+    rep["peak_rss_kb_per_vertex"] = None if peak is None else 1024.0 * peak / max(len(points), 1)
     rep["seed"] = job.options.seed
     rep["optimized"] = optimization is not None and optimization["accepted"]
     if optimization is not None:

@@ -48,6 +48,20 @@ def test_d2_coarse_is_a_valid_tagged_mesh(d2):
     assert (np.abs(c[~cut]).max(axis=1) > 0.95).all()
 
 
+def test_report_states_peak_memory_and_memory_per_vertex(d2):
+    result, _ = d2
+    rep = result.report
+    # the kernel's own high-water mark, read after the job: never below what the report saw
+    status = Path("/proc/self/status").read_text()
+    hwm_mb = (
+        int(next(ln for ln in status.splitlines() if ln.startswith("VmHWM:")).split()[1]) / 1024
+    )
+    assert 50.0 < rep["peak_rss_mb"] <= hwm_mb
+    assert rep["peak_rss_kb_per_vertex"] == pytest.approx(
+        1024.0 * rep["peak_rss_mb"] / len(result.points)
+    )
+
+
 def test_progress_is_reported_in_order(d2):
     _, events = d2
     stages = [e.stage for e in events]

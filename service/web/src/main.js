@@ -443,6 +443,7 @@ const FIGURES = [
   ["proximity_max_h", "Max. distance to the surface (h)"],
   ["optimized", "Optimized"],
   ["time_total_s", "Meshing time (s)"],
+  ["peak_rss_mb", "Peak memory (MB)"],
 ];
 
 function reportTable(report) {
