@@ -88,12 +88,11 @@ def run_one(case: str, bench_dir: Path, ref: dict, seed: int | None = None) -> d
 
     seed : the job's ``options.seed`` instead of the case file's (``bench/seeds.py``)
     """
-    import resource
-
     import numpy as np
 
     from meshing import generate
     from meshing.compile import compile_domain
+    from meshing.pipeline import peak_rss_mb
 
     job = json.loads((bench_dir / f"{case}.json").read_text())
     if seed is not None:
@@ -138,7 +137,7 @@ def run_one(case: str, bench_dir: Path, ref: dict, seed: int | None = None) -> d
         "refined": org.get("refined_vertices"),
         "organize_s": org.get("time_s"),
         **_optimization_figures(rep),
-        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_mb": peak_rss_mb(),
         "report": rep,
     }
 
