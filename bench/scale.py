@@ -293,6 +293,14 @@ def table(data: dict) -> str:
         f = fit.get(key)
         return "n/a (fewer than two sizes)" if f is None else f"n^{f['exponent']:.2f}"
 
+    elsewhere = [r for r in ok if r.get("machine", meta["machine"]) != meta["machine"]]
+    if elsewhere:
+        lines.append(
+            "Measured on another machine than the run's: "
+            + "; ".join(f"h = {r['h']:g} on {r['machine']}" for r in elsewhere)
+            + ". Machines of one kind differ in speed, so the fits below mix them."
+        )
+        lines.append("")
     lines.append(
         f"Growth fitted by least squares on log-log over the {fit['sizes']} sizes from "
         f"{fit['from_tets'] // 1000}k tets on: wall time {ex('wall_s')}, CPU time "
@@ -453,6 +461,7 @@ def main(argv: list[str] | None = None) -> int:
         load_before = os.getloadavg()[0]
         r = spawn(args.case, h, args.bench_dir, timeout)
         r.update(load_before=load_before, load_after=os.getloadavg()[0], commit=_commit())
+        r["machine"] = _load("run").machine()
         r["date"] = f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
         rows = [x for x in rows if x["h"] != h] + [r]
         rows.sort(key=lambda x: -x["h"])

@@ -86,3 +86,16 @@ def test_throughput_ratio_of_medians():
     s = tp.summarize(runs)
     assert s["median_jobs_per_min"] == {1: 11.0, 2: 19.5}
     assert s["ratio"] == pytest.approx(19.5 / 11.0)
+
+
+def test_table_names_rows_measured_on_another_machine(scale):
+    rows = [_row(0.09, 50_000, 150.0, 600.0), _row(0.0714, 100_000, 330.0, 1100.0)]
+    meta = {"date": "d", "commit": "c", "machine": "m1", "cores": 2, "load_start": 2.0,
+            "load_end": 3.0}  # fmt: skip
+    rows[0]["machine"] = "m1"
+    data = {"case": "D3", "h0": 0.09, "meta": meta, "rows": rows, "fit": scale.fits(rows, 40_000)}
+    assert "another machine" not in scale.table(data)
+    rows[1]["machine"] = "m2"
+    text = scale.table(data)
+    assert "Measured on another machine than the run's: h = 0.0714 on m2." in text
+    assert "h = 0.09 on" not in text
