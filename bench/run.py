@@ -47,12 +47,15 @@ ROW = r"\|\s*(D\d)\s*\|.*\|\s*([\d.]+)\s*\|\s*([\d.]+)\s*\|\s*(-?\d+)\s*\|\s*$"
 
 def reference_table(bench_dir: Path) -> dict[str, dict]:
     """Exact volume and boundary Euler characteristic per case, from the benchmark README."""
-    text = (bench_dir / "README.md").read_text()
-    ref = {}
-    for line in text.splitlines():
-        m = re.match(
-            r"\|\s*(D\d)\s*\|.*\|\s*([\d.]+)\s*\|\s*([\d.]+)\s*\|\s*(-?\d+)\s*\|\s*$", line
+    readme = bench_dir / "README.md"
+    if not readme.is_file():
+        raise SystemExit(
+            f"bench: no benchmark cases at {bench_dir} ({readme.name} is missing); "
+            "pass --bench-dir DIR, the folder of D1.json .. D7.json and their README.md"
         )
+    ref = {}
+    for line in readme.read_text().splitlines():
+        m = re.match(ROW, line)
         if m:
             ref[m.group(1)] = {
                 "h": float(m.group(2)),
