@@ -660,19 +660,10 @@ def write_section(out: Path, name: str, block: str) -> None:
     out.write_text(text)
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
-        ).stdout.strip()
-    except OSError:
-        return "?"
-
-
 def _meta(repeats: int) -> dict:
     return {
         "date": f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC",
-        "commit": _commit(),
+        "commit": _load_run().commit(),
         "machine": machine(),
         "versions": tool_versions(),
         "repeats": repeats,

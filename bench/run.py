@@ -86,6 +86,21 @@ def machine() -> str:
     )
 
 
+def commit() -> str:
+    """The short commit of this checkout (the one measured), ``"?"`` when git cannot tell.
+
+    The benches name it in their sections; it is read in the repository of this file, not in
+    the current directory.
+    """
+    try:
+        r = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
+        )
+    except OSError:
+        return "?"
+    return r.stdout.strip() or "?"
+
+
 def run_one(case: str, bench_dir: Path, ref: dict, seed: int | None = None) -> dict:
     """Mesh one case in this process and return its figures (called in a child process).
 
@@ -283,7 +298,8 @@ def write_results(rows: list[dict], out: Path) -> None:
     lines = [
         "# Benchmark results",
         "",
-        f"Written by `python bench/run.py` on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC.",
+        f"Written by `python bench/run.py` on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
+        f"at commit {commit()}.",
         f"Machine: {machine()}.",
         "",
         "The final meshes (default options, so optimized). Referee: sharp-edge points",

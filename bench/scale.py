@@ -181,14 +181,6 @@ def spawn(case: str, h: float, bench_dir: Path, timeout_s: float) -> dict:
 # the section
 
 
-def _commit() -> str:
-    try:
-        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-        return r.stdout.strip() or "?"
-    except OSError:
-        return "?"
-
-
 def _dirty() -> list[str]:
     """Tracked files of the mesher with uncommitted changes (the run measured them)."""
     try:
@@ -206,7 +198,7 @@ def _dirty() -> list[str]:
 def _meta() -> dict:
     return {
         "date": f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC",
-        "commit": _commit(),
+        "commit": _load("run").commit(),
         "dirty": _dirty(),
         "machine": _load("run").machine(),
         "cores": os.cpu_count(),
@@ -460,8 +452,9 @@ def main(argv: list[str] | None = None) -> int:
             timeout = min(timeout, max(60.0, end_by - time.time()))
         load_before = os.getloadavg()[0]
         r = spawn(args.case, h, args.bench_dir, timeout)
-        r.update(load_before=load_before, load_after=os.getloadavg()[0], commit=_commit())
-        r["machine"] = _load("run").machine()
+        run = _load("run")
+        r.update(load_before=load_before, load_after=os.getloadavg()[0], commit=run.commit())
+        r["machine"] = run.machine()
         r["date"] = f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
         rows = [x for x in rows if x["h"] != h] + [r]
         rows.sort(key=lambda x: -x["h"])

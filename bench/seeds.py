@@ -96,7 +96,7 @@ def section(
     """
     kept = kept or []
     ok = [r for r in rows + kept if not failures(r)]
-    commit = bench_compare._commit()
+    commit = bench_run.commit()
     lines = [
         START,
         "",
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     kept = []
     if args.keep and store.exists():
         kept = [r for r in json.loads(store.read_text()) if r["case"] not in cases]
-    commit = bench_compare._commit()
+    commit = bench_run.commit()
     written = f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC" + (f" at {commit}" if commit else "")
     todo = [(c, s) for s in seeds for c in cases]
     rows = []

@@ -243,15 +243,9 @@ def table(data: dict) -> str:
 
 
 def _meta() -> dict:
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
-        ).stdout.strip()
-    except OSError:
-        commit = "?"
     return {
         "date": f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC",
-        "commit": commit or "?",
+        "commit": _load("run").commit(),
         "machine": _load("run").machine(),
         "cores": os.cpu_count(),
     }

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+from pathlib import Path
+
 import pytest
 
 from tests.bench_helpers import load_bench
@@ -26,3 +29,14 @@ def test_a_missing_benchmark_folder_is_one_clear_line(tmp_path):
         run.reference_table(tmp_path / "nowhere")
     msg = str(e.value)
     assert str(tmp_path / "nowhere") in msg and "--bench-dir" in msg and "\n" not in msg
+
+
+def test_the_commit_is_the_checkouts_whatever_the_current_directory(tmp_path, monkeypatch):
+    root = Path(__file__).resolve().parents[1]
+    head = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=root
+    ).stdout.strip()
+    if not head:
+        pytest.skip("not a git checkout")
+    monkeypatch.chdir(tmp_path)  # not a repository: a plain `git rev-parse` here fails
+    assert load_bench("run").commit() == head
