@@ -312,14 +312,17 @@ def table(data: dict) -> str:
                 f"Extrapolated by the fits to {TARGET_TETS:,} tets: about {t1m / 60:.0f} min "
                 f"and {m1m:.0f} MB."
             )
-        reached = big["n_tets"] >= 0.9 * TARGET_TETS
+        # the bars are judged at about a million tets (the range is 50k-1M), also
+        # when the run went on to larger sizes
+        near = [r for r in ok if r["n_tets"] >= 0.9 * TARGET_TETS]
+        one_m = min(near, key=lambda r: abs(math.log(r["n_tets"] / TARGET_TETS)), default=None)
         verdict = []
-        if reached:
+        if one_m is not None:
             verdict.append(
-                f"1M tets in {big['wall_s'] / 60:.1f} min "
-                f"({'met' if big['wall_s'] <= TARGET_WALL_S else 'NOT met'}, <= 15 min) and "
-                f"{big['peak_mb']:.0f} MB "
-                f"({'met' if big['peak_mb'] <= TARGET_PEAK_MB else 'NOT met'}, <= 8 GB)"
+                f"1M tets ({one_m['n_tets']}) in {one_m['wall_s'] / 60:.1f} min "
+                f"({'met' if one_m['wall_s'] <= TARGET_WALL_S else 'NOT met'}, <= 15 min) and "
+                f"{one_m['peak_mb']:.0f} MB "
+                f"({'met' if one_m['peak_mb'] <= TARGET_PEAK_MB else 'NOT met'}, <= 8 GB)"
             )
         else:
             msg = f"1M tets not reached (largest measured: {big['n_tets']})"
@@ -330,11 +333,13 @@ def table(data: dict) -> str:
                     f"~{m1m:.0f} MB ({'met' if m1m <= TARGET_PEAK_MB else 'NOT met'}, <= 8 GB)"
                 )
             verdict.append(msg)
-        c = fit.get("cpu_s")
+        top = one_m["n_tets"] if one_m is not None else big["n_tets"]
+        upto = fits([r for r in ok if r["n_tets"] <= top], fit["from_tets"])
+        f, c = upto.get("wall_s"), upto.get("cpu_s")
         if f is not None:
             small = min((r["n_tets"] for r in ok if r["n_tets"] >= fit["from_tets"]), default=0)
             verdict.append(
-                f"time growth over {small // 1000}k-{big['n_tets'] // 1000}k tets "
+                f"time growth over {small // 1000}k-{top // 1000}k tets ({upto['sizes']} sizes) "
                 f"n^{f['exponent']:.2f} wall, n^{c['exponent']:.2f} CPU "
                 f"({'met' if f['exponent'] <= TARGET_EXPONENT + 0.05 else 'NOT met'}, "
                 "about n^1.2 or better)"

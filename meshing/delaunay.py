@@ -1,13 +1,12 @@
 """Delaunay tetrahedralization behind one interface.
 
 The self-organization retriangulates its point set many times; every caller goes through
-:func:`delaunay`. Two backends, equal on points in general position: ``"qhull"`` (scipy's,
-the default) and ``"bowyer-watson"`` (:mod:`meshing.bowyer_watson`, incremental insertion with
-exact predicates, about three times faster per call on the self-organization's point sets).
-Bowyer-Watson is not the default yet: any change of the Delaunay step re-draws the
-self-organization's trajectory (which of the non-unique triangulations of the seed lattice,
-and the order of the tets), and on that draw D6's organized boundary misses the surface by
-0.159 h (bound 0.15 h); see DEVELOPERS.md.
+:func:`delaunay`. Two backends, equal on points in general position: ``"bowyer-watson"``
+(:mod:`meshing.bowyer_watson`, incremental insertion with exact predicates, the default
+:data:`BACKEND`, about three times faster per call on the self-organization's point sets) and
+``"qhull"`` (scipy's). Any change of the Delaunay step re-draws the self-organization's
+trajectory (which of the non-unique triangulations of the seed lattice, and the order of the
+tets), so the quality bars are checked over seeds (DEVELOPERS.md, ``bench/seeds.py``).
 """
 
 from __future__ import annotations

@@ -99,3 +99,20 @@ def test_table_names_rows_measured_on_another_machine(scale):
     text = scale.table(data)
     assert "Measured on another machine than the run's: h = 0.0714 on m2." in text
     assert "h = 0.09 on" not in text
+
+
+def test_the_bars_are_judged_at_a_million_tets_when_the_run_goes_beyond(scale):
+    # 50k, 100k, ..., 800k at n^1.0, then 1.03M at n^1.0 and 2M far slower (n^1.5 there)
+    ns = [50_000 * 2**k for k in range(5)] + [1_030_000, 2_000_000]
+    walls = [0.6 * n / 1000 for n in ns[:-1]] + [0.6 * 1_030 * (2_000 / 1_030) ** 1.5]
+    peaks = [6.5e-3 * n for n in ns[:-1]] + [13_000.0]
+    rows = [_row(0.09 / 2 ** (k / 3), n, w, p) for k, (n, w, p) in
+            enumerate(zip(ns, walls, peaks, strict=True))]  # fmt: skip
+    meta = {"date": "d", "commit": "c", "machine": "m", "cores": 2, "load_start": 1.0,
+            "load_end": 1.0}  # fmt: skip
+    data = {"case": "D3", "h0": 0.09, "meta": meta, "rows": rows, "fit": scale.fits(rows, 40_000)}
+    text = scale.table(data)
+    # the 2M size fails both bars; the 1.03M size meets them and is the one judged
+    assert "1M tets (1030000) in 10.3 min (met, <= 15 min) and 6695 MB (met, <= 8 GB)" in text
+    assert "time growth over 50k-1030k tets (6 sizes) n^1.00 wall" in text
+    assert "At the largest size (2000000 tets)" in text
