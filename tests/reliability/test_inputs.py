@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import copy
+import ctypes
 import json
 import math
 import re
@@ -349,6 +350,17 @@ def _rss_mb() -> float:
     return 0.0
 
 
+def _trim() -> None:
+    """Hand the C heap's free pages back to the OS (glibc ``malloc_trim``), so that RSS counts
+    what the process holds, not what malloc keeps cached for reuse: after a freed multi-MB
+    body glibc raises its mmap threshold and serves the next large buffers from a heap it does
+    not shrink by itself."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: RSS as it is
+        pass
+
+
 def test_s6_depth_and_width(api):
     """S6: CSG depth 33 gives 422 too_deep; JSON nesting 10^3 and 10^5 gives 400 within
     50 ms (best of three); 10^5 children gives 422 too_many_nodes; the API's memory grows by
@@ -364,6 +376,7 @@ def test_s6_depth_and_width(api):
     with api.client() as c:  # the first job loads the mesher's modules: not the growth asked
         assert c.post("/v1/jobs:validate", json=SAMPLE).status_code == 200
     gc.collect()
+    _trim()
     rss0 = _rss_mb()
     with api.client() as c:
         r = c.post("/v1/jobs", json={**SAMPLE, "domain": nested(32)})
@@ -388,7 +401,11 @@ def test_s6_depth_and_width(api):
         t_wide = time.perf_counter() - t0
         assert r.status_code == 422 and r.json()["code"] == "too_many_nodes", r.text
         assert t_wide < 5.0  # a hang guard: 0.7 s at load 4, 2.1 s at load 6 (no target)
+    # the API's growth, not the test's own data: the 10^5-deep body and the last response,
+    # which holds its request's 10^5-children body, are this client's (about 14 MB)
+    del body, wide, r
     gc.collect()
+    _trim()
     growth = _rss_mb() - rss0
     assert growth <= 50, growth
     print(
