@@ -196,11 +196,12 @@ def _dirty() -> list[str]:
 
 
 def _meta() -> dict:
+    run = _load("run")
     return {
         "date": f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC",
-        "commit": _load("run").commit(),
+        "commit": run.commit(),
         "dirty": _dirty(),
-        "machine": _load("run").machine(),
+        "machine": run.machine(),
         "cores": os.cpu_count(),
         "load_start": None,
         "load_end": None,

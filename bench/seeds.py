@@ -96,14 +96,13 @@ def section(
     """
     kept = kept or []
     ok = [r for r in rows + kept if not failures(r)]
-    commit = bench_run.commit()
     lines = [
         START,
         "",
         "## Seeds (issue 2: different seeds, same quality)",
         "",
         f"Written by `python bench/seeds.py` on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
-        f"{' at ' + commit if commit else ''}, "
+        f" at {bench_run.commit()}, "
         f"seeds {seeds[0]}-{seeds[-1]}, {jobs} run(s) at a time (wall times shared the machine).",
         f"Machine: {bench_run.machine()}.",
     ]
@@ -164,8 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     kept = []
     if args.keep and store.exists():
         kept = [r for r in json.loads(store.read_text()) if r["case"] not in cases]
-    commit = bench_run.commit()
-    written = f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC" + (f" at {commit}" if commit else "")
+    written = f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC at {bench_run.commit()}"
     todo = [(c, s) for s in seeds for c in cases]
     rows = []
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:

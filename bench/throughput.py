@@ -243,10 +243,11 @@ def table(data: dict) -> str:
 
 
 def _meta() -> dict:
+    run = _load("run")
     return {
         "date": f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC",
-        "commit": _load("run").commit(),
-        "machine": _load("run").machine(),
+        "commit": run.commit(),
+        "machine": run.machine(),
         "cores": os.cpu_count(),
     }
 

@@ -402,7 +402,7 @@ def test_s6_depth_and_width(api):
         assert r.status_code == 422 and r.json()["code"] == "too_many_nodes", r.text
         assert t_wide < 5.0  # a hang guard: 0.7 s at load 4, 2.1 s at load 6 (no target)
     # the API's growth, not the test's own data: the 10^5-deep body and the last response,
-    # which holds its request's 10^5-children body, are this client's (about 14 MB)
+    # which holds its request's 10^5-children body, are this client's (about 11 MB)
     del body, wide, r
     gc.collect()
     _trim()
